@@ -1,0 +1,27 @@
+# Two commands do all the set-up on a fresh machine:
+#   make demo   builds .venv and runs the main job on the embedded example
+#   make test   builds .venv and runs the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+DEMO   ?= demo
+
+.PHONY: demo test benchmark clean
+
+$(BIN)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[test]'
+	touch $@
+
+demo: $(BIN)/.installed
+	$(BIN)/kr-sim paper $(DEMO) --overwrite
+
+test: $(BIN)/.installed
+	$(BIN)/python -m pytest -q
+
+benchmark: $(BIN)/.installed
+	$(BIN)/python benchmarks/run.py docs/BENCHMARKS.md
+
+clean:
+	rm -rf $(VENV) $(DEMO)

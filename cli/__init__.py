@@ -1,0 +1,1 @@
+"""Thin click commands over the library (installed as `keyregion.cli`)."""

@@ -1,0 +1,210 @@
+"""The flight folder: the one on-disk form every source of frames is turned into.
+
+```
+FLIGHT/flight.json    camera {width, height, fx, fy, cx, cy[, dist]}, fps, source, notes
+FLIGHT/frames/NNNNNN.jpg
+FLIGHT/telemetry.csv  frame,time_s,lat,lon,alt_m,heading_deg,roll_deg,pitch_deg
+FLIGHT/truth.csv      frame,time_s,lat,lon,alt_m,heading_deg   (simulator only)
+```
+Telemetry is what the drone logged (lat/lon may be empty on a GPS-denied flight); truth is
+what really happened and must never reach an estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .errors import InputError
+
+TELEMETRY_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "roll_deg", "pitch_deg")
+TRUTH_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg")
+_DECIMALS = {"time_s": 4, "lat": 8, "lon": 8, "alt_m": 3, "heading_deg": 3, "roll_deg": 3, "pitch_deg": 3}
+
+
+class FlightError(InputError):
+    """A flight folder that does not follow the contract."""
+
+
+@dataclass(frozen=True)
+class TelemetryRow:
+    """One logged sample per frame; any sensor may be missing (None)."""
+
+    frame: int
+    time_s: float
+    lat: float | None = None
+    lon: float | None = None
+    alt_m: float | None = None
+    heading_deg: float | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class TruthRow:
+    """Where the camera really was (the simulator knows; real flights have none)."""
+
+    frame: int
+    time_s: float
+    lat: float
+    lon: float
+    alt_m: float
+    heading_deg: float
+
+
+@dataclass(frozen=True)
+class Flight:
+    """A flight folder opened for reading: camera, frame list and logged telemetry."""
+
+    root: Path
+    camera: Intrinsics
+    fps: float
+    source: str
+    notes: str
+    telemetry: tuple[TelemetryRow, ...]
+    meta: dict = field(default_factory=dict)
+
+    @classmethod
+    def open(cls, root: str | Path) -> "Flight":
+        root = Path(root)
+        meta_path = root / "flight.json"
+        if not meta_path.is_file():
+            raise FlightError(f"{root}: not a flight folder (no flight.json); create one with kr-sim flight or kr-import")
+        meta = _read_json(meta_path)
+        try:
+            camera = Intrinsics.from_json(meta["camera"])
+            fps = float(meta["fps"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise FlightError(f"{meta_path}: bad or missing 'camera'/'fps' ({exc}); see the flight folder format in the README") from None
+        telemetry = tuple(_read_rows(root / "telemetry.csv", TelemetryRow, TELEMETRY_COLUMNS[:2]))
+        for row in telemetry:
+            if not (root / "frames" / frame_name(row.frame)).is_file():
+                raise FlightError(f"{root / 'frames' / frame_name(row.frame)}: frame listed in telemetry.csv is missing")
+        extra = {k: v for k, v in meta.items() if k not in ("camera", "fps", "source", "notes")}
+        return cls(root, camera, fps, str(meta.get("source", "")), str(meta.get("notes", "")), telemetry, extra)
+
+    @property
+    def frames(self) -> list[int]:
+        return [row.frame for row in self.telemetry]
+
+    def frame_path(self, frame: int) -> Path:
+        return self.root / "frames" / frame_name(frame)
+
+    def read_frame(self, frame: int) -> np.ndarray:
+        """The frame as RGB uint8."""
+        image = cv2.imread(str(self.frame_path(frame)), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FlightError(f"{self.frame_path(frame)}: cannot be read as an image")
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    def truth(self) -> list[TruthRow] | None:
+        path = self.root / "truth.csv"
+        return read_truth(path) if path.is_file() else None
+
+
+def frame_name(frame: int) -> str:
+    return f"{frame:06d}.jpg"
+
+
+def read_truth(path: str | Path) -> list[TruthRow]:
+    return list(_read_rows(Path(path), TruthRow, TRUTH_COLUMNS))
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FlightError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise FlightError(f"{path}: expected a JSON object")
+    return data
+
+
+def _read_rows(path: Path, record: type, required: Sequence[str]) -> Iterator:
+    """Parse a CSV into records, naming the file and line of the first bad value."""
+    if not path.is_file():
+        raise FlightError(f"{path}: missing; a flight folder needs it (see the README's flight folder format)")
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in required if c not in (reader.fieldnames or [])]
+        if missing:
+            raise FlightError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(f.name for f in fields(record))}")
+        for line, raw in enumerate(reader, start=2):
+            values = {}
+            for f in fields(record):
+                text = (raw.get(f.name) or "").strip()
+                if not text:
+                    if f.name in required:
+                        raise FlightError(f"{path}:{line}: empty '{f.name}'")
+                    values[f.name] = None
+                    continue
+                try:
+                    values[f.name] = int(text) if f.name == "frame" else float(text)
+                except ValueError:
+                    raise FlightError(f"{path}:{line}: '{f.name}' is not a number: {text!r}") from None
+                if f.name != "frame" and not math.isfinite(values[f.name]):
+                    raise FlightError(f"{path}:{line}: '{f.name}' is not finite: {text!r}")
+            yield record(**values)
+
+
+def _format(value: float | int | None, column: str) -> str:
+    if value is None:
+        return ""
+    if column == "frame":
+        return str(int(value))
+    return f"{value:.{_DECIMALS[column]}f}"
+
+
+def write_rows(path: Path, rows: Sequence, columns: Sequence[str]) -> None:
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(columns)
+        for row in rows:
+            d = asdict(row)
+            writer.writerow([_format(d[c], c) for c in columns])
+
+
+def write_metadata(root: Path, camera: Intrinsics, fps: float, source: str, notes: str, **extra) -> None:
+    meta = {"camera": camera.to_json(), "fps": fps, "source": source, "notes": notes, **extra}
+    (root / "flight.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def write_frame(root: Path, frame: int, image_rgb: np.ndarray, jpeg_quality: int = 90) -> None:
+    ok = cv2.imwrite(str(root / "frames" / frame_name(frame)), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR),
+                     [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        raise OSError(f"could not write frame {frame} under {root}")
+
+
+@contextmanager
+def atomic_folder(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Build a folder beside `out` and swap it in only when complete, so a failure loses nothing."""
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out}: already exists; choose another path or pass --overwrite")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
