@@ -4,7 +4,8 @@
 FLIGHT/flight.json    camera {width, height, fx, fy, cx, cy[, dist]}, fps, source, notes
 FLIGHT/frames/NNNNNN.jpg
 FLIGHT/telemetry.csv  frame,time_s,lat,lon,alt_m,heading_deg,roll_deg,pitch_deg
-FLIGHT/truth.csv      frame,time_s,lat,lon,alt_m,heading_deg   (simulator only)
+FLIGHT/truth.csv      frame,time_s,lat,lon,alt_m,heading_deg[,roll_deg,pitch_deg]   (simulator only)
+FLIGHT/labels.json    per frame, the cars in view as detection ground truth   (simulator only)
 ```
 Telemetry is what the drone logged (lat/lon may be empty on a GPS-denied flight); truth is
 what really happened and must never reach an estimate.
@@ -54,7 +55,10 @@ class TelemetryRow:
 
 @dataclass(frozen=True)
 class TruthRow:
-    """Where the camera really was (the simulator knows; real flights have none)."""
+    """Where the camera really was (the simulator knows; real flights have none).
+
+    The simulator also writes the true attitude (optional columns beyond the contract).
+    """
 
     frame: int
     time_s: float
@@ -62,6 +66,8 @@ class TruthRow:
     lon: float
     alt_m: float
     heading_deg: float
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
 
 
 @dataclass(frozen=True)

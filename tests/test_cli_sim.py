@@ -114,3 +114,22 @@ def test_bad_arguments_exit_2_with_one_clear_line(argv, message, small_world, tm
     assert len(lines) == 1 and message in lines[0], err
     assert "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_labels_give_each_visible_car_a_box_of_its_true_size(small_world, small_flight):
+    world = load_world(small_world)
+    flight = Flight.open(small_flight)
+    labels = json.loads((small_flight / "labels.json").read_text())
+    assert set(labels) == {p.name for p in (small_flight / "frames").iterdir()}
+    cars = {c.id: c for c in world.cars}
+    gsd = json.loads((small_flight / "flight.json").read_text())["frame_gsd_m"]
+    sizes = []
+    for boxes in labels.values():
+        for box in boxes:
+            x1, y1, x2, y2 = box["bbox_xyxy"]
+            assert 0 <= x1 < x2 <= flight.camera.width and 0 <= y1 < y2 <= flight.camera.height
+            if box["visible"] == 1.0:
+                car = cars[box["car_id"]]
+                sizes.append(max(x2 - x1, y2 - y1) / (car.length_m / gsd))
+    assert len(sizes) > 10
+    assert 0.8 < np.median(sizes) < 1.2  # the long side of the box is about the car's length

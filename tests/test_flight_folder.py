@@ -12,7 +12,7 @@ def test_simulated_flight_follows_the_flight_folder_contract(small_flight):
     assert {"fps", "source", "notes"} <= set(meta)
     header = (small_flight / "telemetry.csv").read_text().splitlines()[0]
     assert header == ",".join(TELEMETRY_COLUMNS)
-    assert (small_flight / "truth.csv").read_text().splitlines()[0] == ",".join(TRUTH_COLUMNS)
+    assert (small_flight / "truth.csv").read_text().splitlines()[0].startswith(",".join(TRUTH_COLUMNS))
     flight = Flight.open(small_flight)
     assert flight.frames == list(range(len(flight.frames))) and len(flight.frames) >= 5
     image = flight.read_frame(0)

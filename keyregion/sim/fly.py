@@ -25,7 +25,7 @@ import numpy as np
 
 from ..camera import Intrinsics, Pose, gsd_m, ground_to_image_homography
 from ..errors import InputError
-from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, atomic_folder, write_frame,
+from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, atomic_folder, frame_name, write_frame,
                       write_metadata, write_rows)
 from .paths import PATHS, make_path
 from .render import draw_cars
@@ -167,6 +167,45 @@ def render_frame(scene_rgb: np.ndarray, world: World, intr: Intrinsics, pose: Po
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
+def car_corners(cars: list[Car] | tuple[Car, ...]) -> np.ndarray:
+    """Ground corners (N, 4, 2) of each car's body: front-left, front-right, rear-right, rear-left."""
+    h = np.radians([c.heading_deg for c in cars])
+    fwd = np.stack([np.sin(h), np.cos(h)], axis=1) * (np.array([c.length_m for c in cars]) / 2)[:, None]
+    right = np.stack([np.cos(h), -np.sin(h)], axis=1) * (np.array([c.width_m for c in cars]) / 2)[:, None]
+    centre = np.array([[c.e, c.n] for c in cars])
+    return np.stack([centre + fwd - right, centre + fwd + right, centre - fwd + right, centre - fwd - right], axis=1)
+
+
+def car_labels(intr: Intrinsics, pose: Pose, cars: list[Car], corners: np.ndarray,
+               min_visible: float = 0.4) -> list[dict]:
+    """Axis-aligned image boxes of the cars in view (the body, not its shadow): detection ground truth.
+
+    A car cut by the frame edge is kept, clipped, while at least `min_visible` of its box is inside.
+    """
+    near = np.hypot(corners[:, 0, 0] - pose.e, corners[:, 0, 1] - pose.n) < 4 * pose.height_m + 20
+    if not near.any():
+        return []
+    idx = np.flatnonzero(near)
+    pts = corners[idx].reshape(-1, 2)
+    proj = ground_to_image_homography(intr, pose) @ np.vstack([pts.T, np.ones(len(pts))])
+    in_front = (proj[2] > 0).reshape(-1, 4).all(axis=1)
+    uv = (proj[:2] / np.where(proj[2] > 0, proj[2], 1.0)).T.reshape(-1, 4, 2)
+    labels = []
+    for k, box_pts, ok in zip(idx, uv, in_front):
+        if not ok:
+            continue
+        x1, y1 = box_pts.min(axis=0)
+        x2, y2 = box_pts.max(axis=0)
+        cx1, cy1, cx2, cy2 = max(x1, 0.0), max(y1, 0.0), min(x2, intr.width), min(y2, intr.height)
+        if cx2 <= cx1 or cy2 <= cy1:
+            continue
+        visible = (cx2 - cx1) * (cy2 - cy1) / ((x2 - x1) * (y2 - y1))
+        if visible >= min_visible:
+            labels.append({"bbox_xyxy": [round(float(v), 2) for v in (cx1, cy1, cx2, cy2)], "class": "car",
+                           "car_id": cars[k].id, "kind": cars[k].kind, "visible": round(float(visible), 3)})
+    return labels
+
+
 def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwrite: bool = False,
                     progress: bool = True) -> dict:
     """Write a flight folder over `world`; returns a summary (frames, length, seconds, warnings)."""
@@ -210,8 +249,8 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
         for i, (t, la, lo, a, h, r, p) in enumerate(zip(times, gps_lat, gps_lon, logged_alt, logged_heading,
                                                          logged_roll, logged_pitch))
     ]
-    truth = [TruthRow(i, float(t), float(la), float(lo), float(h), float(y))
-             for i, (t, la, lo, h, y) in enumerate(zip(times, lat, lon, height, yaw))]
+    truth = [TruthRow(i, float(t), float(la), float(lo), float(h), float(y), float(r), float(p))
+             for i, (t, la, lo, h, y, r, p) in enumerate(zip(times, lat, lon, height, yaw, roll, pitch))]
 
     cars, changed = change_cars(world, config, np.random.default_rng([config.seed, 13]))
     scene_rgb = world.ground_image()
@@ -227,15 +266,19 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
         if config.video:
             writer = cv2.VideoWriter(str(tmp / "flight.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), config.fps,
                                      (intr.width, intr.height))
+        corners = car_corners(cars)
+        labels = {}
         for i, pose in enumerate(tqdm(poses, desc=f"flight {Path(out).name}", unit="frame", disable=not progress)):
             image = render_frame(scene_rgb, world, intr, pose, config, rng)
             write_frame(tmp, i, image, config.jpeg_quality)
+            labels[frame_name(i)] = car_labels(intr, pose, cars, corners)
             if writer is not None:
                 writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         if writer is not None:
             writer.release()
         write_rows(tmp / "telemetry.csv", telemetry, TELEMETRY_COLUMNS)
-        write_rows(tmp / "truth.csv", truth, TRUTH_COLUMNS)
+        write_rows(tmp / "truth.csv", truth, TRUTH_COLUMNS + ("roll_deg", "pitch_deg"))
+        (tmp / "labels.json").write_text(json.dumps(labels) + "\n")
         if changed:
             (tmp / "cars.json").write_text(json.dumps({"cars": world.cars_to_json(cars)}, indent=1) + "\n")
         write_metadata(tmp, intr, config.fps, "kr-sim", f"simulated {config.path} flight at {config.altitude_m:.1f} m",
