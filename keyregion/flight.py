@@ -110,10 +110,7 @@ class Flight:
 
     def read_frame(self, frame: int) -> np.ndarray:
         """The frame as RGB uint8."""
-        image = cv2.imread(str(self.frame_path(frame)), cv2.IMREAD_COLOR)
-        if image is None:
-            raise FlightError(f"{self.frame_path(frame)}: cannot be read as an image")
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return read_image(self.frame_path(frame))
 
     def truth(self) -> list[TruthRow] | None:
         path = self.root / "truth.csv"
@@ -214,3 +211,32 @@ def atomic_folder(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+
+
+def image_sources(path: str | Path) -> list[Path]:
+    """The images to process: a flight folder's frames, a folder of images, or one image file."""
+    path = Path(path)
+    if path.is_file():
+        if path.suffix.lower() not in IMAGE_SUFFIXES:
+            raise InputError(f"{path}: not an image ({', '.join(IMAGE_SUFFIXES)}), a folder of images or a flight folder")
+        return [path]
+    if (path / "flight.json").is_file():
+        flight = Flight.open(path)
+        return [flight.frame_path(f) for f in flight.frames]
+    if path.is_dir():
+        images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise InputError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+        return images
+    raise InputError(f"{path}: no such file or folder")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Any image file as RGB uint8."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{path}: cannot be read as an image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -23,10 +23,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..camera import Intrinsics, Pose, gsd_m, ground_to_image_homography
+from ..camera import Intrinsics, Pose, footprint, gsd_m, ground_to_image_homography
 from ..errors import InputError
-from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, atomic_folder, frame_name, write_frame,
-                      write_metadata, write_rows)
+from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, atomic_folder, frame_name, read_image,
+                      write_frame, write_metadata, write_rows)
+from ..plots import draw_path, save_png
 from .paths import PATHS, make_path
 from .render import draw_cars
 from .scene import Car, sample_car
@@ -206,6 +207,17 @@ def car_labels(intr: Intrinsics, pose: Pose, cars: list[Car], corners: np.ndarra
     return labels
 
 
+def path_picture(world: World, positions: np.ndarray, footprints: list[np.ndarray]) -> np.ndarray:
+    """The flown path (red) and every tenth frame's footprint (white) over the world preview."""
+    preview = read_image(world.root / "preview.png")
+    scale = preview.shape[1] / world.scene.width_m
+
+    def to_px(en: np.ndarray) -> np.ndarray:
+        return np.stack([(en[:, 0] + world.scene.width_m / 2) * scale, (world.scene.height_m / 2 - en[:, 1]) * scale], 1)
+
+    return draw_path(preview, to_px(positions), [to_px(f) for f in footprints])
+
+
 def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwrite: bool = False,
                     progress: bool = True) -> dict:
     """Write a flight folder over `world`; returns a summary (frames, length, seconds, warnings)."""
@@ -279,6 +291,7 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
         write_rows(tmp / "telemetry.csv", telemetry, TELEMETRY_COLUMNS)
         write_rows(tmp / "truth.csv", truth, TRUTH_COLUMNS + ("roll_deg", "pitch_deg"))
         (tmp / "labels.json").write_text(json.dumps(labels) + "\n")
+        save_png(tmp / "path.png", path_picture(world, positions, [footprint(intr, p) for p in poses[::10]]))
         if changed:
             (tmp / "cars.json").write_text(json.dumps({"cars": world.cars_to_json(cars)}, indent=1) + "\n")
         write_metadata(tmp, intr, config.fps, "kr-sim", f"simulated {config.path} flight at {config.altitude_m:.1f} m",
