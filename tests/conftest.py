@@ -26,3 +26,14 @@ def small_flight(small_world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("flight") / "f"
     simulate_flight(load_world(small_world), SMALL_FLIGHT, out, progress=False)
     return out
+
+
+DETECT_FLIGHT = FlightConfig(path="lawnmower", altitude_m=30.0, width=384, height=216, fps=1.0, speed_mps=15.0,
+                             area_m=110.0, seed=5)  # 0.11 m/px, inside the built-in detector's range
+
+
+@pytest.fixture(scope="session")
+def detect_flight(small_world, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("detect") / "f"
+    simulate_flight(load_world(small_world), DETECT_FLIGHT, out, progress=False)
+    return out
