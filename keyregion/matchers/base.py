@@ -1,0 +1,139 @@
+"""The one interface every keypoint engine (SIFT now, learned matchers later) implements.
+
+Registration only ever sees `Features` and index pairs, so an engine can be swapped by name
+without touching the map index or the geometry. Image conditioning is part of the engine's
+configuration because what helps one engine hurts another: CLAHE helps SIFT on real drone
+video but lowers LoFTR's lock rate (VNS report, section 4.4), so each engine declares its own
+measured default.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass, fields, replace
+from typing import ClassVar
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints (N, 2) float32 in image pixels (pixel (0, 0) centred at (0.5, 0.5)),
+    descriptors (N, D) and optional detector scores (N,), higher is stronger."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        kp = np.asarray(self.keypoints, dtype=np.float32).reshape(-1, 2)
+        desc = np.asarray(self.descriptors)
+        if desc.ndim != 2 or len(desc) != len(kp):
+            raise ValueError(f"descriptors must be (N, D) with N = {len(kp)}, got {desc.shape}")
+        object.__setattr__(self, "keypoints", kp)
+        if self.scores is not None:
+            scores = np.asarray(self.scores, dtype=np.float32).reshape(-1)
+            if len(scores) != len(kp):
+                raise ValueError(f"scores must have {len(kp)} entries, got {len(scores)}")
+            object.__setattr__(self, "scores", scores)
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    def subset(self, index: np.ndarray) -> Features:
+        """The features at `index` (integer indices or a boolean mask)."""
+        scores = None if self.scores is None else self.scores[index]
+        return Features(self.keypoints[index], self.descriptors[index], scores)
+
+    @classmethod
+    def empty(cls, dim: int, dtype: np.dtype = np.float32) -> Features:
+        return cls(np.zeros((0, 2), np.float32), np.zeros((0, dim), dtype), np.zeros(0, np.float32))
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """Conditioning applied to every image before extraction: grey conversion, optional CLAHE."""
+
+    clahe: bool = False
+    clahe_clip: float = 2.0
+    clahe_tiles: int = 8
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """RGB or grey uint8 in, grey uint8 out."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3):
+            raise ValueError(f"expected a uint8 grey or RGB image, got {image.dtype} {image.shape}")
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        if self.clahe:
+            tiles = (self.clahe_tiles, self.clahe_tiles)
+            gray = cv2.createCLAHE(clipLimit=self.clahe_clip, tileGridSize=tiles).apply(gray)
+        return gray
+
+
+def radius_nms(keypoints: np.ndarray, scores: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the keypoints kept by greedy non-maximum suppression within `radius` pixels.
+
+    The strongest keypoint wins its neighbourhood; this sets the density of a reference map
+    (the key-region paper's 6115 vs 1224 keypoints came from NMS radii 1 and 25).
+    """
+    if radius <= 0 or len(keypoints) < 2:
+        return np.arange(len(keypoints))
+    order = np.argsort(-scores, kind="stable")
+    pts = keypoints[order]
+    neighbours = cKDTree(pts).query_ball_point(pts, r=radius)
+    suppressed = np.zeros(len(pts), bool)
+    keep = []
+    for i, near in enumerate(neighbours):
+        if not suppressed[i]:
+            keep.append(i)
+            suppressed[near] = True
+    return np.sort(order[keep])
+
+
+class Matcher(ABC):
+    """A keypoint engine: `extract` features of one image, `match` two feature sets.
+
+    Subclasses set `name` (the registry key), `config_class` (a frozen dataclass of their
+    knobs) and `default_preprocess` (chosen by measurement for that engine).
+    """
+
+    name: ClassVar[str]
+    config_class: ClassVar[type]
+    default_preprocess: ClassVar[Preprocess] = Preprocess()
+    query_options: ClassVar[frozenset[str]] = frozenset()
+    """Config fields that do not change the features of an indexed map (matching, frame caps)."""
+
+    def __init__(self, config: object | None = None, preprocess: Preprocess | None = None) -> None:
+        self.config = self.config_class() if config is None else config
+        self.preprocess = self.default_preprocess if preprocess is None else preprocess
+
+    @classmethod
+    def from_options(cls, **options: object) -> Matcher:
+        """Build from flat keyword options: `Preprocess` fields (e.g. ``clahe=False``) and the
+        engine's config fields; an unknown key raises InputError naming the valid ones."""
+        pre_keys = {f.name for f in fields(Preprocess)}
+        cfg_keys = {f.name for f in fields(cls.config_class)}
+        unknown = sorted(set(options) - pre_keys - cfg_keys)
+        if unknown:
+            valid = ", ".join(sorted(pre_keys | cfg_keys))
+            raise InputError(f"matcher {cls.name!r}: unknown option(s) {', '.join(unknown)}; valid: {valid}")
+        pre = {k: v for k, v in options.items() if k in pre_keys}
+        cfg = {k: v for k, v in options.items() if k in cfg_keys}
+        return cls(cls.config_class(**cfg), replace(cls.default_preprocess, **pre))
+
+    @abstractmethod
+    def extract(self, image: np.ndarray, max_features: int | None = None) -> Features:
+        """Features of a grey or RGB uint8 image; `max_features` caps the count (strongest kept)."""
+
+    @abstractmethod
+    def match(self, a: Features, b: Features) -> np.ndarray:
+        """(M, 2) int index pairs (i into `a`, j into `b`) of putative correspondences."""
+
+    def fingerprint(self) -> dict:
+        """Everything that changes the features, so an index built otherwise is detected as stale."""
+        config = {k: v for k, v in asdict(self.config).items() if k not in self.query_options}
+        return {"name": self.name, "config": config, "preprocess": asdict(self.preprocess)}
