@@ -1,0 +1,255 @@
+"""The Omni-Modeler: a label-free car encoder on a generic VGG-11 (after Karnes & Yilmaz 2023).
+
+Per tapped layer, each position's channel vector is a sample. FastICA on samples from the
+flight's own crops gives an unmixing matrix (the *letters*); k-means over the letter
+vectors gives a codebook (the *words*); a crop's *sentence* is each layer's word
+histogram, concatenated. Nothing is trained with labels, and the whole fitted state is
+plain numbers, so a dictionary carries its encoder to another machine.
+
+Crops are canonicalised (`crops.prepare_crop`): fixed ground resolution, long axis
+horizontal. The 180° ambiguity that leaves is settled by a rule, brighter half to the left
+(`half_turn="brighter-left"`); describing each crop together with its half-turn
+(`"both"`, exactly invariant) measured as accurate at twice the cost, and ignoring the
+ambiguity (`"none"`) far worse.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.cluster import KMeans
+from sklearn.decomposition import FastICA
+from sklearn.exceptions import ConvergenceWarning
+
+from ..errors import InputError
+from .colour import centre_histogram
+from .crops import DEFAULT_SIZE, Crop, prepare_crop
+from .vgg import TAPS, VGG11, load_vgg11, random_vgg11
+
+FORMAT = "keyregion-omni-modeler"
+VERSION = 1
+ASSIGNMENTS = ("soft", "hard")
+HALF_TURNS = ("both", "brighter-left", "none")
+ICA_MAX_ITER = 100  # FastICA may stop unconverged here: 50 and 200 iterations re-identified alike
+SOFTNESS = 0.1      # soft assignment temperature, as a share of the mean squared distance to the nearest word
+
+
+@dataclass(frozen=True)
+class LayerModel:
+    """What was fitted for one tapped layer: the letters (unmixing) and the words (codebook)."""
+
+    mean: np.ndarray        # C: the samples' mean
+    unmixing: np.ndarray    # n_letters × C: FastICA's whitening and unmixing in one matrix
+    words: np.ndarray       # n_words × n_letters: k-means centres in letter space
+    bandwidth: float        # soft-assignment temperature (SOFTNESS × mean squared distance to the nearest word)
+
+    def to_json(self) -> dict:
+        return {k: _round(v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LayerModel":
+        return cls(np.asarray(d["mean"], np.float64), np.asarray(d["unmixing"], np.float64),
+                   np.asarray(d["words"], np.float64), float(d["bandwidth"]))
+
+
+def _round(value):
+    """Eight significant digits: float32 precision, a third shorter in JSON than repr."""
+    if isinstance(value, np.ndarray):
+        return [_round(v) for v in value] if value.ndim > 1 else [float(f"{v:.8g}") for v in value]
+    return float(f"{value:.8g}")
+
+
+class OmniModeler(TransformerMixin, BaseEstimator):
+    """Scikit-learn estimator: `fit(crops)` on unannotated crops, `transform` → N×D sentences.
+
+    Crops are `Crop` records (from `prepare`, i.e. `prepare_crop` with this estimator's
+    `crop_size`, `target_gsd_m` and `half_turn`) or plain RGB uint8 arrays of one car each,
+    which are canonicalised here. Sentences are float32 and L2-normalised, so a dot product
+    is their cosine similarity. Defaults are the best of the re-identification benchmark on
+    the simulator (`benchmarks/reid.py`); `colour_weight` scales a block of the car body's HSV
+    histogram against the unit-norm word histograms of the layers.
+    """
+
+    def __init__(self, layers: Sequence[str] = ("conv3", "conv4", "conv5"), n_letters: int = 32, n_words: int = 256,
+                 assignment: str = "soft", crop_size: tuple[int, int] = DEFAULT_SIZE, target_gsd_m: float = 0.05,
+                 canonicalize: bool = True, half_turn: str = "brighter-left", colour_weight: float = 2.0,
+                 max_samples: int = 10000, max_fit_crops: int = 1000, backbone_weights: str | None = None,
+                 backbone_seed: int = 0, batch_size: int = 32, random_state: int = 0) -> None:
+        self.layers = layers
+        self.n_letters = n_letters
+        self.n_words = n_words
+        self.assignment = assignment
+        self.crop_size = crop_size
+        self.target_gsd_m = target_gsd_m
+        self.canonicalize = canonicalize
+        self.half_turn = half_turn
+        self.colour_weight = colour_weight
+        self.max_samples = max_samples
+        self.max_fit_crops = max_fit_crops
+        self.backbone_weights = backbone_weights
+        self.backbone_seed = backbone_seed
+        self.batch_size = batch_size
+        self.random_state = random_state
+
+    def _check(self) -> None:
+        unknown = [name for name in self.layers if name not in TAPS]
+        checks = [
+            (self.assignment in ASSIGNMENTS, f"assignment {self.assignment!r}: choose soft or hard"),
+            (self.half_turn in HALF_TURNS, f"half_turn {self.half_turn!r}: choose one of {', '.join(HALF_TURNS)}"),
+            (len(self.layers) > 0 and not unknown, f"VGG-11 layers {list(self.layers)}: choose from {', '.join(TAPS)}"),
+            (1 <= self.n_letters <= 512, f"n_letters {self.n_letters} must be 1 to 512"),
+            (2 <= self.n_words <= 4096, f"n_words {self.n_words} must be 2 to 4096"),
+            (self.colour_weight >= 0, f"colour weight {self.colour_weight} must be ≥ 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise InputError(message)
+
+    @property
+    def backbone(self) -> VGG11:
+        """The VGG-11 this encoder taps, loaded on first use (see `vgg.load_vgg11`)."""
+        if getattr(self, "_backbone", None) is None:
+            self._backbone = load_vgg11(self.backbone_weights, self.backbone_seed)
+        return self._backbone
+
+    # -- crops and features -----------------------------------------------------------------
+
+    def prepare(self, image: np.ndarray, bbox_xyxy: tuple[float, float, float, float] | None = None,
+                gsd_m: float | None = None) -> Crop:
+        """A canonical crop of one box of a frame, as this encoder expects it."""
+        return prepare_crop(image, bbox_xyxy, gsd_m, self.target_gsd_m, self.crop_size, self.canonicalize,
+                            brighter_left=self.half_turn == "brighter-left")
+
+    def _images(self, crops: Sequence[Crop | np.ndarray]) -> np.ndarray:
+        if len(crops) == 0:
+            raise InputError("no crops to encode")
+        width, height = self.crop_size
+        out = np.empty((len(crops), height, width, 3), np.uint8)
+        for i, crop in enumerate(crops):
+            image = crop.image if isinstance(crop, Crop) else self.prepare(crop).image
+            if image.shape[:2] != out.shape[1:3]:
+                raise InputError(f"crop {i} is {image.shape[1]}×{image.shape[0]} px; this encoder takes "
+                                 f"{width}×{height} (prepare it with .prepare)")
+            out[i] = image
+        return out
+
+    def _batches(self, images: np.ndarray) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+        """Per batch: its images and layer → n×P×C activations (with `half_turn="both"`, P covers both turns)."""
+        for start in range(0, len(images), self.batch_size):
+            chunk = images[start:start + self.batch_size]
+            views = [chunk, chunk[:, ::-1, ::-1]] if self.half_turn == "both" else [chunk]
+            taps = [self.backbone.tap(np.ascontiguousarray(v), tuple(self.layers)) for v in views]
+            yield chunk, {name: torch.cat([t[name].permute(0, 2, 3, 1).flatten(1, 2) for t in taps], dim=1)
+                          .double().numpy() for name in self.layers}
+
+    # -- fitting ----------------------------------------------------------------------------
+
+    def fit(self, crops: Sequence[Crop | np.ndarray], y=None) -> "OmniModeler":
+        """Learn letters and words per layer from unannotated crops (labels are never used).
+
+        At most `max_fit_crops` crops are used, and from them `max_samples` positions per
+        layer, drawn evenly over the crops with `random_state`.
+        """
+        self._check()
+        rng = np.random.default_rng(self.random_state)
+        if len(crops) > self.max_fit_crops:
+            crops = [crops[i] for i in np.sort(rng.choice(len(crops), self.max_fit_crops, replace=False))]
+        images = self._images(crops)
+        quota = math.ceil(self.max_samples / len(images))
+        samples: dict[str, list[np.ndarray]] = {name: [] for name in self.layers}
+        for _, features in self._batches(images):
+            for name, f in features.items():
+                samples[name] += [row[np.sort(rng.choice(len(row), min(quota, len(row)), replace=False))] for row in f]
+        self.layer_models_ = {}
+        for name in self.layers:
+            x = np.concatenate(samples[name])
+            if len(x) > self.max_samples:
+                x = x[np.sort(rng.choice(len(x), self.max_samples, replace=False))]
+            self.layer_models_[name] = self._fit_layer(x)
+        return self
+
+    def _fit_layer(self, samples: np.ndarray) -> LayerModel:
+        n_letters = min(self.n_letters, samples.shape[1], len(samples) - 1)
+        if len(samples) < self.n_words:
+            raise InputError(f"{len(samples)} samples cannot make {self.n_words} words: give more crops")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            warnings.filterwarnings("ignore", "There are some small singular values")  # dead ReLUs; not kept
+            ica = FastICA(n_components=n_letters, whiten="unit-variance", whiten_solver="eigh", max_iter=ICA_MAX_ITER,
+                          tol=1e-3, random_state=self.random_state).fit(samples)
+        letters = (samples - ica.mean_) @ ica.components_.T
+        km = KMeans(n_clusters=self.n_words, n_init=3, random_state=self.random_state).fit(letters)
+        bandwidth = SOFTNESS * float(np.mean(np.min(_sq_dist(letters, km.cluster_centers_), axis=1)))
+        return LayerModel(ica.mean_.copy(), ica.components_.copy(), km.cluster_centers_.copy(), max(bandwidth, 1e-6))
+
+    # -- encoding ---------------------------------------------------------------------------
+
+    def _histograms(self, name: str, features: np.ndarray) -> np.ndarray:
+        model = self.layer_models_[name]
+        n, p, _ = features.shape
+        letters = (features.reshape(n * p, -1) - model.mean) @ model.unmixing.T
+        d2 = _sq_dist(letters, model.words)
+        if self.assignment == "hard":
+            weights = np.zeros_like(d2)
+            weights[np.arange(len(d2)), d2.argmin(axis=1)] = 1.0
+        else:
+            logits = -(d2 - d2.min(axis=1, keepdims=True)) / model.bandwidth
+            weights = np.exp(logits)
+            weights /= weights.sum(axis=1, keepdims=True)
+        hist = np.sqrt(weights.reshape(n, p, -1).mean(axis=1))  # square root: bursty words count less
+        return hist / np.maximum(np.linalg.norm(hist, axis=1, keepdims=True), 1e-12)
+
+    def transform(self, crops: Sequence[Crop | np.ndarray]) -> np.ndarray:
+        """N×D float32 sentences, L2-normalised (D = len(layers)·n_words [+ colour bins])."""
+        if not hasattr(self, "layer_models_"):
+            raise InputError("the Omni-Modeler is not fitted: call fit(crops) or from_state(state) first")
+        out = []
+        for chunk, features in self._batches(self._images(crops)):
+            blocks = [self._histograms(name, features[name]) for name in self.layers]
+            if self.colour_weight > 0:
+                blocks.append(self.colour_weight * np.stack([centre_histogram(im) for im in chunk]))
+            out.append(np.concatenate(blocks, axis=1))
+        sentences = np.concatenate(out)
+        return (sentences / np.linalg.norm(sentences, axis=1, keepdims=True)).astype(np.float32)
+
+    # -- state ------------------------------------------------------------------------------
+
+    def get_state(self) -> dict:
+        """Everything needed to encode elsewhere, as plain JSON numbers, lists and strings."""
+        if not hasattr(self, "layer_models_"):
+            raise InputError("the Omni-Modeler is not fitted: nothing to save")
+        params = {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
+                  if k != "backbone_weights"}
+        return {"format": FORMAT, "version": VERSION, "params": params,
+                "backbone": {"name": "vgg11", "id": self.backbone.backbone_id,
+                             "weights_sha256": self.backbone.weights_sha256},
+                "layers": {name: m.to_json() for name, m in self.layer_models_.items()}}
+
+    @classmethod
+    def from_state(cls, state: dict, backbone_weights: str | None = None) -> "OmniModeler":
+        """Rebuild a fitted encoder; refuses a backbone whose weights differ from the ones it was fitted on."""
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        if found != FORMAT:
+            raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {FORMAT!r})")
+        if state.get("version") != VERSION:
+            raise InputError(f"Omni-Modeler state version {state.get('version')} is not {VERSION}")
+        model = cls(**state["params"], backbone_weights=backbone_weights)
+        expected = state["backbone"]
+        if backbone_weights is None and expected["id"].startswith("vgg11-random:"):
+            model._backbone = random_vgg11(model.backbone_seed)  # not whatever the hub cache holds now
+        if model.backbone.weights_sha256 != expected["weights_sha256"]:
+            raise InputError(f"this encoder was fitted on backbone {expected['id']} (weights sha256 "
+                             f"{expected['weights_sha256'][:12]}); {model.backbone.backbone_id} differs: pass "
+                             f"the same VGG-11 weights file")
+        model.layer_models_ = {name: LayerModel.from_json(d) for name, d in state["layers"].items()}
+        return model
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.maximum((a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None, :], 0.0)

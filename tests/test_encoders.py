@@ -1,0 +1,161 @@
+"""The re-identification encoder: VGG-11 weights, the Omni-Modeler estimator, canonical crops."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from sklearn.base import clone
+
+from keyregion.encoders import OmniModeler, load_vgg11, prepare_crop, random_vgg11
+from keyregion.encoders.vgg import TAPS
+from keyregion.errors import InputError
+
+SMALL = dict(layers=("conv2", "conv3"), n_letters=8, n_words=8, crop_size=(64, 32), target_gsd_m=0.1,
+             max_samples=3000, colour_weight=1.0)
+
+
+def car_scene(angle_deg: float, colour=(200, 40, 40), scale: float = 1.0, seed: int = 0):
+    """A 4.5 × 1.8 m car-like box with a dark windscreen on textured asphalt at 0.1 m/px / `scale`."""
+    rng = np.random.default_rng(seed)
+    side = int(160 * scale)
+    img = np.clip(rng.normal(95, 6, (side, side, 1)) + np.zeros(3), 0, 255).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0 * scale)
+    c, a = np.array([side / 2, side / 2]), np.radians(angle_deg)
+    u = np.array([np.cos(a), np.sin(a)])
+
+    def rect(centre, size, fill):
+        pts = cv2.boxPoints(((float(centre[0]), float(centre[1])), (size[0] * scale, size[1] * scale), angle_deg))
+        cv2.fillPoly(img, [np.round(pts * 16).astype(np.int32)], fill, cv2.LINE_AA, shift=4)
+        return pts
+
+    body = rect(c, (45, 18), colour)
+    rect(c + 10 * scale * u, (6, 15), (25, 25, 35))
+    rect(c - 14 * scale * u, (4, 14), (60, 20, 20))
+    x, y, w, h = cv2.boundingRect(np.round(body).astype(np.int32))
+    return img, (x, y, x + w, y + h)
+
+
+@pytest.fixture(scope="module")
+def fitted() -> tuple[OmniModeler, list]:
+    crops = [prepare_crop(*car_scene(a, col, seed=i), gsd_m=0.1, target_gsd_m=0.1, size=(64, 32))
+             for i, (a, col) in enumerate([(0, (200, 40, 40)), (30, (40, 60, 190)), (75, (230, 230, 225)),
+                                           (120, (30, 30, 30)), (160, (40, 150, 60)), (200, (150, 150, 150))])]
+    return OmniModeler(**SMALL).fit(crops), crops
+
+
+def torchvision_style_file(path, seed: int = 7) -> dict:
+    state = {f"features.{k}": v for k, v in random_vgg11(seed).features.state_dict().items()}
+    state |= {"classifier.0.weight": torch.zeros(4, 4), "classifier.0.bias": torch.zeros(4)}
+    torch.save(state, path)
+    return state
+
+
+def test_torchvision_state_dict_loads_strictly_and_changes_the_output(tmp_path):
+    path = tmp_path / "vgg11-0000.pth"
+    state = torchvision_style_file(path)
+    loaded = load_vgg11(path)
+    assert torch.equal(loaded.features[18].weight, state["features.18.weight"])
+    x = np.random.default_rng(0).integers(0, 255, (1, 32, 32, 3), dtype=np.uint8)
+    assert not torch.allclose(loaded.tap(x, ("conv3",))["conv3"], random_vgg11(0).tap(x, ("conv3",))["conv3"])
+    assert loaded.backbone_id.startswith("vgg11-pretrained:")
+
+
+@pytest.mark.parametrize("content", ["garbage", "wrong-shape", "not-a-dict", "missing"])
+def test_bad_weights_file_raises_input_error_naming_it(tmp_path, content):
+    path = tmp_path / f"{content}.pth"
+    if content == "garbage":
+        path.write_bytes(b"this is not a checkpoint")
+    elif content == "wrong-shape":
+        state = {f"features.{k}": v for k, v in random_vgg11(0).features.state_dict().items()}
+        state["features.3.weight"] = torch.zeros(128, 32, 3, 3)
+        torch.save(state, path)
+    elif content == "not-a-dict":
+        torch.save([torch.zeros(3)], path)
+    with pytest.raises(InputError, match=str(path).replace(".", r"\.")):
+        load_vgg11(path)
+
+
+def test_backbone_id_and_hash_differ_between_seeds_and_between_files(tmp_path):
+    a, b = random_vgg11(0), random_vgg11(1)
+    assert a.backbone_id == "vgg11-random:seed0" and a.backbone_id != b.backbone_id
+    assert a.weights_sha256 != b.weights_sha256 and a.weights_sha256 == random_vgg11(0).weights_sha256
+    torchvision_style_file(tmp_path / "a.pth", seed=1)
+    torchvision_style_file(tmp_path / "b.pth", seed=2)
+    assert load_vgg11(tmp_path / "a.pth").backbone_id != load_vgg11(tmp_path / "b.pth").backbone_id
+
+
+def test_layers_sit_at_torchvision_indices():
+    features = random_vgg11(0).features
+    kinds = {i: type(m).__name__ for i, m in enumerate(features)}
+    assert [i for i, k in kinds.items() if k == "Conv2d"] == [0, 3, 6, 8, 11, 13, 16, 18]
+    assert [i for i, k in kinds.items() if k == "MaxPool2d"] == [2, 5, 10, 15, 20]
+    assert all(kinds[i + 1] == "ReLU" for i in (0, 3, 6, 8, 11, 13, 16, 18))
+
+
+def test_taps_are_the_named_relu_outputs():
+    x = np.zeros((2, 64, 128, 3), np.uint8)
+    out = random_vgg11(0).tap(x, ("conv3", "conv5"))
+    assert out["conv3"].shape == (2, 256, 16, 32) and out["conv5"].shape == (2, 512, 4, 8)
+    assert TAPS["conv3"] == 9 and all(float(t.min()) >= 0 for t in out.values())
+    with pytest.raises(InputError, match="conv9"):
+        random_vgg11(0).tap(x, ("conv9",))
+
+
+def test_fit_transform_gives_l2_normalised_float32_sentences(fitted):
+    model, crops = fitted
+    x = model.transform(crops)
+    assert x.shape == (len(crops), 2 * 8 + 12 * 4 * 4) and x.dtype == np.float32
+    assert np.allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-5)
+    plain = model.transform([c.image for c in crops[:2]])  # plain arrays are canonicalised too
+    assert plain.shape == (2, x.shape[1])
+
+
+def test_fixed_random_state_fits_the_same_encoder(fitted):
+    model, crops = fitted
+    again = OmniModeler(**SMALL).fit(crops)
+    assert np.array_equal(again.transform(crops), model.transform(crops))
+
+
+def test_is_a_scikit_learn_estimator(fitted):
+    copy = clone(fitted[0])
+    assert copy.get_params() == fitted[0].get_params() and not hasattr(copy, "layer_models_")
+    assert copy.set_params(n_words=5).n_words == 5
+
+
+def test_state_through_json_reproduces_transform(fitted):
+    model, crops = fitted
+    restored = OmniModeler.from_state(json.loads(json.dumps(model.get_state())))
+    assert np.allclose(restored.transform(crops), model.transform(crops), atol=1e-5)
+
+
+def test_state_refuses_another_backbone(fitted):
+    state = json.loads(json.dumps(fitted[0].get_state()))
+    state["params"]["backbone_seed"] = 1
+    with pytest.raises(InputError, match="fitted on backbone vgg11-random:seed0"):
+        OmniModeler.from_state(state)
+
+
+def test_unfitted_transform_says_what_to_do():
+    with pytest.raises(InputError, match="not fitted"):
+        OmniModeler(**SMALL).transform([np.zeros((32, 64, 3), np.uint8)])
+
+
+def test_rotated_car_is_canonicalised_to_the_same_descriptor(fitted):
+    model = fitted[0]
+    level, turned = (prepare_crop(*car_scene(a, seed=9), gsd_m=0.1, target_gsd_m=0.1, size=(64, 32))
+                     for a in (0, 37))
+    assert abs(turned.angle_deg - 37) < 5 or abs(abs(turned.angle_deg - 37) - 180) < 5
+    a, b = model.transform([level, turned])
+    assert float(a @ b) > 0.9
+
+
+def test_finer_crop_is_resampled_to_the_target_ground_resolution():
+    coarse = prepare_crop(*car_scene(37), gsd_m=0.1)
+    fine = prepare_crop(*car_scene(37, scale=2.0), gsd_m=0.05)
+    assert coarse.image.shape == fine.image.shape == (64, 128, 3)
+    diff = np.abs(coarse.image.astype(float) - fine.image.astype(float)).mean()
+    assert diff < 12 and abs(coarse.angle_deg - fine.angle_deg) < 5
