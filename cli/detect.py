@@ -7,9 +7,10 @@ from pathlib import Path
 
 import click
 
-from keyregion.detection import DETECTORS, SliceConfig, make_detection_model, write_detections
+from keyregion.detection import (DETECTORS, FileDetections, ModelDetections, SliceConfig, make_detection_model,
+                                 write_detections)
 from keyregion.detection.sliced import MATCH_METRICS, POSTPROCESS_TYPES, detect_images
-from keyregion.flight import image_sources, read_image
+from keyregion.flight import frame_name, image_sources, read_image
 from keyregion.plots import draw_detections, save_png
 
 from ._common import entry_point, json_option, quiet_option, report
@@ -39,6 +40,21 @@ def detector_options(command):
     for option in reversed(options):
         command = option(command)
     return command
+
+
+detections_option = click.option(
+    "--detections", type=click.Path(path_type=Path),
+    help="Use these detections (kr-detect JSON or COCO results, keyed by frame file name) instead of a detector.")
+
+
+def detection_source(flight, detector, detections, model_path, config_path, classes, confidence, slice_size,
+                     overlap, standard_pred, postprocess, match_metric, match_threshold):
+    """The detections of a flight's frames: from --detections FILE, or the chosen detector run per frame."""
+    if detections is not None:
+        return FileDetections(detections, [frame_name(f) for f in flight.frames])
+    config = slice_config(classes, confidence, slice_size, overlap, standard_pred, postprocess, match_metric,
+                          match_threshold)
+    return ModelDetections(make_detection_model(detector, model_path, config_path, confidence), config, detector)
 
 
 def slice_config(classes, confidence, slice_size, overlap, standard_pred, postprocess, match_metric,

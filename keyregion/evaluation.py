@@ -7,6 +7,7 @@ one operating score threshold, the one a pipeline actually runs at.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -101,3 +102,75 @@ def yolo_boxes(label_path: str | Path, width: int, height: int) -> list[list[flo
             raise InputError(f"{label_path}:{line_no}: expected 'class cx cy w h', got {line!r}") from None
         boxes.append([(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height])
     return boxes
+
+
+# --------------------------------------------------------------------------------------------
+# identities against the simulator's cars
+
+
+@dataclass(frozen=True)
+class IdentityScores:
+    """Identities of a dictionary scored against the cars a flight saw.
+
+    An identity is correct when its ground centre lies within `radius_m` of a true car (its
+    nearest) and no other identity claims that car; recall counts the seen cars so claimed.
+    """
+
+    identities: int
+    seen_cars: int
+    correct: int
+    duplicates: int        # identities that claim a car another identity also claims
+    unmatched: int         # identities near no true car (false detections, bad georeference)
+    precision: float
+    recall: float
+    mean_center_error_m: float
+    median_center_error_m: float
+    radius_m: float
+
+    def to_json(self) -> dict:
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+
+
+def identity_scores(centers_en: np.ndarray, cars_en: np.ndarray, seen: np.ndarray,
+                    radius_m: float = 1.5) -> IdentityScores:
+    """Score identity centres (N, 2) against true car centres (M, 2), in one metric frame.
+
+    `seen` (M,) marks the cars the flight saw whole at least once; identities may still claim
+    an unseen car (a partly seen one), which counts as correct but not toward recall.
+    """
+    centers_en, cars_en = np.asarray(centers_en, float).reshape(-1, 2), np.asarray(cars_en, float).reshape(-1, 2)
+    seen = np.asarray(seen, bool)
+    d = np.linalg.norm(centers_en[:, None, :] - cars_en[None, :, :], axis=2) if len(cars_en) else np.zeros((len(centers_en), 0))
+    nearest = d.argmin(axis=1) if d.shape[1] else np.full(len(centers_en), -1)
+    dist = d[np.arange(len(centers_en)), nearest] if d.shape[1] else np.full(len(centers_en), np.inf)
+    near = dist <= radius_m
+    claims = np.bincount(nearest[near], minlength=len(cars_en))
+    correct = near & (claims[np.maximum(nearest, 0)] == 1)
+    found = np.zeros(len(cars_en), bool)
+    found[nearest[correct]] = True
+    errors = dist[correct]
+    n, n_seen = len(centers_en), int(seen.sum())
+    return IdentityScores(
+        identities=n, seen_cars=n_seen, correct=int(correct.sum()), duplicates=int((near & ~correct).sum()),
+        unmatched=int((~near).sum()), precision=float(correct.sum() / n) if n else 0.0,
+        recall=float((found & seen).sum() / n_seen) if n_seen else 0.0,
+        mean_center_error_m=float(errors.mean()) if len(errors) else float("nan"),
+        median_center_error_m=float(np.median(errors)) if len(errors) else float("nan"), radius_m=radius_m)
+
+
+def flight_cars(flight_root: str | Path, min_visible: float = 0.999) -> tuple[list[dict], np.ndarray]:
+    """A simulated flight's true cars (its own cars.json where cars moved, else its world's)
+    and which of them it saw whole in at least one frame (from labels.json)."""
+    root = Path(flight_root)
+    own = root / "cars.json"
+    if own.is_file():
+        cars = json.loads(own.read_text())["cars"]
+    else:
+        world = json.loads((root / "flight.json").read_text()).get("world", "../world")
+        cars = json.loads(((root / world).resolve() / "world.json").read_text())["cars"]
+    labels_path = root / "labels.json"
+    if not labels_path.is_file():
+        raise InputError(f"{root}: no labels.json; identity scores need a simulated flight (kr-sim)")
+    whole = {box["car_id"] for boxes in json.loads(labels_path.read_text()).values() for box in boxes
+             if box.get("visible", 0.0) >= min_visible}
+    return cars, np.array([car["id"] in whole for car in cars], bool)

@@ -11,7 +11,6 @@ import dataclasses
 import json
 import math
 import os
-import uuid
 from dataclasses import dataclass
 from functools import cached_property
 from numbers import Integral, Real
@@ -29,6 +28,7 @@ from rasterio.errors import RasterioIOError
 from rasterio.windows import Window
 
 from .errors import InputError
+from .fileio import atomic_path
 
 FloatOrArray = float | np.ndarray
 Pair = tuple[FloatOrArray, FloatOrArray]
@@ -424,12 +424,6 @@ def write_geotiff(
     else:
         _require_int("jpeg_quality", jpeg_quality, 1, 100)
         profile.update(compress="jpeg", photometric="ycbcr", jpeg_quality=int(jpeg_quality))
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        with rasterio.open(tmp, "w", **profile) as dst:
-            dst.write(np.moveaxis(image, -1, 0))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as dst:
+        dst.write(np.moveaxis(image, -1, 0))
     return path

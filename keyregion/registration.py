@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from .camera import Intrinsics, apply_homography
 from .errors import InputError
+from .fileio import atomic_path
 from .geo import ReferenceMap
 from .matchers import Features, Matcher, make_matcher, radius_nms
 
@@ -281,10 +282,23 @@ class MapIndex:
         if path.suffix != ".npz":
             raise InputError(f"{path}: a map index is saved as .npz")
         f = self.features
-        np.savez_compressed(path, keypoints=f.keypoints, descriptors=f.descriptors,
-                            scores=f.scores if f.scores is not None else np.zeros(len(f), np.float32),
-                            levels=self.levels, meta=np.array(json.dumps(self.meta)))
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, keypoints=f.keypoints, descriptors=f.descriptors,
+                                scores=f.scores if f.scores is not None else np.zeros(len(f), np.float32),
+                                levels=self.levels, meta=np.array(json.dumps(self.meta)))
         return path
+
+    @classmethod
+    def open_or_build(cls, ref_map: ReferenceMap, path: str | Path | None = None, matcher: Matcher | None = None,
+                      config: IndexConfig | None = None, progress: bool = False) -> MapIndex:
+        """The index saved at `path` if it describes this map and matcher, else a new one (saved there)."""
+        matcher = matcher or make_matcher("sift")
+        if path is not None and Path(path).is_file():
+            return cls.load(path, ref_map, matcher)
+        index = cls.build(ref_map, matcher, config, progress)
+        if path is not None:
+            index.save(path)
+        return index
 
     @classmethod
     def load(cls, path: str | Path, ref_map: ReferenceMap | None = None, matcher: Matcher | None = None) -> MapIndex:
@@ -584,17 +598,28 @@ class Registrar:
         return replace(best, seconds=time.perf_counter() - start)
 
     def track(self, frames: Iterable[tuple[np.ndarray, float | None]]) -> Iterator[Registration]:
-        """Register a sequence of (frame, frame_gsd_m): each frame is searched around the last
-        registered one; a lost frame retries a cold start when `recover_cold` is set."""
-        prior = None
+        """Register a sequence of (frame, frame_gsd_m), each searched around the last registered one."""
+        tracker = Tracker(self)
         for frame, gsd in frames:
-            reg = self.register(frame, prior, gsd)
-            if not reg.ok and prior is not None and self.config.recover_cold:
-                cold = self.register(frame, None, gsd)
-                reg = replace(cold, seconds=cold.seconds + reg.seconds) if cold.ok else reg
-            if reg.ok:
-                prior = reg
-            yield reg
+            yield tracker(frame, gsd)
+
+
+class Tracker:
+    """Registers successive frames of one flight: each frame is searched around the last
+    registered one; a lost frame retries a cold start when `recover_cold` is set."""
+
+    def __init__(self, registrar: Registrar) -> None:
+        self.registrar = registrar
+        self.prior: Registration | None = None
+
+    def __call__(self, frame: np.ndarray, frame_gsd_m: float | None = None) -> Registration:
+        reg = self.registrar.register(frame, self.prior, frame_gsd_m)
+        if not reg.ok and self.prior is not None and self.registrar.config.recover_cold:
+            cold = self.registrar.register(frame, None, frame_gsd_m)
+            reg = replace(cold, seconds=cold.seconds + reg.seconds) if cold.ok else reg
+        if reg.ok:
+            self.prior = reg
+        return reg
 
 
 def _footprint_window(reg: Registration, margin_px: float) -> tuple[np.ndarray, np.ndarray]:

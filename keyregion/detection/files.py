@@ -14,29 +14,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 from ..errors import InputError
+from ..fileio import write_json
 from ..flight import frame_name
 from .sliced import Detection
 
 
 def write_detections(path: str | Path, detections: dict[str, list[Detection]]) -> None:
     """Write atomically: a reader never sees half a file, an old file survives a failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {name: [d.to_json() for d in dets] for name, dets in detections.items()}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_json(path, {name: [d.to_json() for d in dets] for name, dets in detections.items()})
 
 
 def read_detections(path: str | Path) -> dict[str, list[Detection]]:

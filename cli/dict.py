@@ -1,0 +1,103 @@
+"""`kr-dict`: look into, check and merge identity dictionaries (the JSON files kr-map writes)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from keyregion.dictionary import DictionaryError, IdentityDictionary
+from keyregion.dictionary import merge as merge_dictionaries
+from keyregion.errors import InputError
+from keyregion.geo import ReferenceMap
+from keyregion.plots import draw_identities
+
+from ._common import entry_point, json_option, overwrite_option, report
+
+_dict_argument = click.argument("path", metavar="DICT", type=click.Path(path_type=Path))
+
+
+@click.group(help=__doc__)
+def kr_dict() -> None:
+    pass
+
+
+@kr_dict.command()
+@_dict_argument
+@click.option("--png", type=click.Path(path_type=Path), help="Draw the identities (ground quads and ids) to this PNG.")
+@click.option("--map", "map_path", type=click.Path(path_type=Path),
+              help="Reference map to draw them over (GeoTIFF, or an image with its anchor JSON).")
+@json_option
+def info(path, png, map_path, as_json) -> None:
+    """What DICT holds: identities, detections, encoder, area, size on disk."""
+    if map_path is not None and png is None:
+        raise InputError("--map is the background of the picture: give --png OUT.png too")
+    dictionary = IdentityDictionary.load(path)
+    s = dictionary.summary()
+    merged = f" + {s['flights'] - 1} merged" if s["flights"] > 1 else ""
+    lines = [(f"{path}: {s['identities']} identities, {s['detections']} detections ({s['avg_detections']} per "
+              f"identity, at most {s['max_detections']}), descriptors of {s['descriptor_dim']} numbers"),
+             (f"flight {s['flight']}{merged}: {s['registered_frames']}/{s['frames']} frames registered by "
+              f"{s['georef']}; created {s['created']}"),
+             (f"encoder {s['encoder']} on {', '.join(s['encoder_layers'])}; detector {s['detector']}; "
+              f"IoU threshold {s['iou_threshold']}")]
+    if s["area_m2"] is not None:
+        lines.append(f"area {s['area_m2']:.0f} m² ({s['extent_m'][0]:.0f} m east × {s['extent_m'][1]:.0f} m north); "
+                     f"{s['bytes']} bytes, {s['bytes_per_identity']} per identity, "
+                     f"{s['bytes_per_detection']} per detection")
+    if png is not None:
+        draw_identities(png, dictionary, ReferenceMap.open(map_path) if map_path is not None else None)
+        s["png"] = str(png)
+        lines.append(f"identities → {png}")
+    report(s, as_json, lines)
+
+
+@kr_dict.command()
+@_dict_argument
+@json_option
+def validate(path, as_json) -> None:
+    """Check DICT against the format (schema and consistency): exit 0 if valid, else 2 and the first problem."""
+    try:
+        dictionary = IdentityDictionary.load(path)
+    except DictionaryError as exc:
+        if as_json:
+            report({"valid": False, "path": str(path), "problem": str(exc)}, True)
+        raise
+    s = dictionary.summary()
+    report({"valid": True, "path": str(path), "identities": s["identities"], "detections": s["detections"]},
+           as_json, [f"{path}: valid ({s['identities']} identities, {s['detections']} detections)"])
+
+
+@kr_dict.command()
+@click.argument("first", metavar="A", type=click.Path(path_type=Path))
+@click.argument("second", metavar="B", type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Merged dictionary to write.")
+@click.option("--distance-m", default=1.5, show_default=True, type=float,
+              help="Identities whose ground centres are mutual nearest neighbours within this become one.")
+@overwrite_option
+@json_option
+def merge(first, second, output, distance_m, overwrite, as_json) -> None:
+    """Join two mapping flights' dictionaries (made with the same encoder) over overlapping ground."""
+    a, b = IdentityDictionary.load(first), IdentityDictionary.load(second)
+    merged = merge_dictionaries(a, b, distance_m)
+    merged.save(output, overwrite=overwrite)
+    joined = len(a.identities) + len(b.identities) - len(merged.identities)
+    warnings = []
+    if a.detector != b.detector:
+        warnings.append(f"{second} was detected with other settings; the merged dictionary records {first}'s")
+    if a.association.get("iou_threshold") != b.association.get("iou_threshold"):
+        warnings.append(f"{second} was associated at IoU {b.association.get('iou_threshold')}, {first} at "
+                        f"{a.association.get('iou_threshold')}")
+    s = merged.summary()
+    summary = {"identities": s["identities"], "detections": s["detections"], "joined": joined,
+               "a_identities": len(a.identities), "b_identities": len(b.identities), "flights": s["flights"],
+               "distance_m": distance_m, "output": str(output), "warnings": warnings}
+    line = (f"{len(a.identities)} + {len(b.identities)} identities, {joined} seen in both (within {distance_m} m) "
+            f"→ {s['identities']} identities, {s['detections']} detections → {output}")
+    report(summary, as_json, [line])
+
+
+main = entry_point(kr_dict, "kr-dict")
+
+if __name__ == "__main__":
+    main()

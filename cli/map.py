@@ -1,0 +1,86 @@
+"""`kr-map`: a mapping flight → an identity dictionary (one self-contained JSON file)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from keyregion.dictionary import IdentityDictionary
+from keyregion.encoders import OmniModeler
+from keyregion.flight import Flight
+from keyregion.geo import ReferenceMap
+from keyregion.georeference import GEOREF_METHODS, flight_georeferencer
+from keyregion.mapping import MappingConfig, map_flight
+from keyregion.plots import draw_identities
+
+from ._common import entry_point, json_option, overwrite_option, quiet_option, report
+from .detect import detection_source, detections_option, detector_options
+
+_defaults = MappingConfig()
+
+
+@click.command(help=__doc__)
+@click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Dictionary JSON to write.")
+@click.option("--map", "map_path", type=click.Path(path_type=Path),
+              help="Reference map (GeoTIFF, or image + anchor JSON); needed by --georef keypoints.")
+@click.option("--georef", type=click.Choice(GEOREF_METHODS), default="keypoints", show_default=True,
+              help="Georeference frames by keypoints against the map, or from the logged GPS/height/heading.")
+@click.option("--index", "index_path", type=click.Path(path_type=Path),
+              help="Map index file (kr-index); built and saved here when missing.")
+@click.option("--iou-threshold", default=_defaults.iou_threshold, show_default=True,
+              help="Ground-box IoU that makes two detections one identity.")
+@click.option("--min-detections", default=_defaults.min_detections, show_default=True,
+              help="Drop identities seen fewer times.")
+@click.option("--min-support", default=_defaults.min_support, show_default=True,
+              help="Drop identities detected in a smaller share of the frames that had them in view.")
+@click.option("--views-per-identity", default=_defaults.views_per_identity, show_default=True,
+              help="Sightings per identity that are encoded (spread over the flight).")
+@detector_options
+@detections_option
+@click.option("--backbone-weights", type=click.Path(path_type=Path),
+              help="torchvision vgg11 .pth for the Omni-Modeler [default: hub cache, else seeded random VGG-11].")
+@click.option("--encoder-from", type=click.Path(path_type=Path),
+              help="Reuse the fitted encoder of this dictionary (so that the two can be merged).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the encoder's sampling, ICA and k-means.")
+@click.option("--png", type=click.Path(path_type=Path),
+              help="Identities over the map [default: OUTPUT's name + _identities.png].")
+@overwrite_option
+@quiet_option
+@json_option
+def map_command(flight_path, output, map_path, georef, index_path, iou_threshold, min_detections,
+                min_support, views_per_identity, detector, detections, model_path, config_path, classes, confidence, slice_size,
+                overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, encoder_from,
+                seed, png, overwrite, quiet, as_json) -> None:
+    if output.exists() and not overwrite:
+        raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
+    flight = Flight.open(flight_path)
+    ref_map = ReferenceMap.open(map_path) if map_path else None
+    config = MappingConfig(iou_threshold=iou_threshold, min_detections=min_detections, min_support=min_support,
+                           views_per_identity=views_per_identity, encoder={"random_state": seed})
+    source = detection_source(flight, detector, detections, model_path, config_path, classes, confidence,
+                              slice_size, overlap, standard_pred, postprocess, match_metric, match_threshold)
+    encoder = None
+    if encoder_from:
+        encoder = OmniModeler.from_state(IdentityDictionary.load(encoder_from).encoder, backbone_weights)
+    elif backbone_weights:
+        config = MappingConfig(**{**config.__dict__, "encoder": {**config.encoder,
+                                                                 "backbone_weights": str(backbone_weights)}})
+    georef = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet)
+    result = map_flight(flight, georef, source, config, encoder, progress=not quiet)
+    result.dictionary.save(output, overwrite=overwrite)
+    png = png or output.with_name(output.stem + "_identities.png")
+    draw_identities(png, result.dictionary, ref_map)
+    summary = {**result.summary(), "output": str(output), "png": str(png), "bytes": output.stat().st_size}
+    report(summary, as_json, [
+        f"{summary['registered_frames']}/{summary['frames']} frames georeferenced ({georef.method}), "
+        f"{summary['detections']} detections → {summary['identities']} identities "
+        f"({summary['avg_detections']} detections each) in {summary['seconds']} s → {output}",
+        f"identities on the map → {png}"])
+
+
+main = entry_point(map_command, "kr-map")
+
+if __name__ == "__main__":
+    main()

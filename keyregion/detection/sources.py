@@ -1,0 +1,54 @@
+"""Where a pipeline's detections come from: a SAHI model run on each frame, or a file.
+
+kr-map and kr-locate take either (`--detector …` or `--detections FILE`), so both are one
+callable: frame file name and pixels in, that frame's detections out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from sahi.models.base import DetectionModel
+
+from ..errors import InputError
+from .files import read_detections
+from .sliced import Detection, SliceConfig, detect
+
+
+class ModelDetections:
+    """Sliced SAHI inference on every frame."""
+
+    needs_image = True
+
+    def __init__(self, model: DetectionModel, config: SliceConfig, name: str = "builtin") -> None:
+        config.validate()
+        self.model, self.config, self.name = model, config, name
+
+    def __call__(self, frame_name: str, image: np.ndarray | None) -> list[Detection]:
+        return detect(self.model, image, self.config)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "slicing": self.config.to_json()}
+
+
+class FileDetections:
+    """Detections someone else's pipeline made, keyed by frame file name (see `files.py`).
+    A frame the file does not list has no detections."""
+
+    needs_image = False
+
+    def __init__(self, path: str | Path, frame_names: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.by_name = read_detections(self.path)
+        if frame_names and not set(frame_names) & set(self.by_name):
+            example = next(iter(self.by_name), "nothing")
+            raise InputError(f"{self.path}: lists none of this flight's frames (it has {example!r}, the flight "
+                             f"{frame_names[0]!r}…); key detections by frame file name")
+
+    def __call__(self, frame_name: str, image: np.ndarray | None = None) -> list[Detection]:
+        return self.by_name.get(frame_name, [])
+
+    def describe(self) -> dict:
+        return {"name": "file", "path": str(self.path)}

@@ -1,0 +1,578 @@
+"""The identity dictionary: what a mapping flight leaves behind for later flights to localize with.
+
+One self-contained JSON file (DESIGN.md §4; schema in `schemas/dictionary.schema.json`): the
+parked cars seen (identities), where each sits on the ground, every detection of it with its
+descriptor, and the encoder state that made the descriptors, so another machine encodes new
+crops the same way. It is read as data only; nothing is ever unpickled.
+
+Merged dictionaries keep their first flight in `source` and the others, in order, in
+`source.merged_from`; each detection's `flight` indexes `[source, *source.merged_from]`, so a
+single-flight dictionary is simply the case with no `merged_from` and every `flight` 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from functools import lru_cache
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from jsonschema import Draft202012Validator, ValidationError
+from scipy.spatial import cKDTree
+from shapely.geometry import MultiPoint, Point, Polygon
+
+from .encoders.omni import FORMAT as ENCODER_FORMAT
+from .encoders.omni import VERSION as ENCODER_VERSION
+from .errors import InputError
+from .fileio import atomic_open
+from .geo import LocalFrame
+
+FORMAT = "keyregion-identity-dictionary"
+VERSION = 1
+SCHEMA_RESOURCE = "schemas/dictionary.schema.json"
+DESCRIPTOR_DECIMALS = 6    # unit-norm sentences: ≤ 5e-7 per number, so a cosine moves by < 2e-5 (~7 kB per 960)
+NORM_TOLERANCE = 1e-3      # descriptors are L2-normalised; rounding moves the norm by ~1e-5
+CENTRE_TOLERANCE_M = 0.5   # how far outside its quad an identity's centre may sit
+MIN_SIDE_M = 0.01          # shorter quad sides mean repeated corners
+
+
+class DictionaryError(InputError):
+    """An identity dictionary that cannot be used; the message names the first problem and where it is."""
+
+
+def utc_now() -> str:
+    """ISO-8601 UTC, to the second: when a dictionary was made."""
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionRecord:
+    """One sighting of an identity: the frame, its image box and the crop's descriptor.
+
+    Only some sightings of an identity are encoded (kr-map's `views_per_identity`, spread over
+    the flight); the others have `descriptor` None and no `descriptor` key in the file.
+    `flight` is 0 except in merged dictionaries (index into `IdentityDictionary.sources`).
+    Compare records through `to_json()`: the descriptor is an array.
+    """
+
+    frame: int
+    bbox_xyxy: tuple[float, float, float, float]
+    score: float
+    descriptor: np.ndarray | None = None   # (descriptor_dim,) float32, L2-normalised
+    flight: int = 0
+
+    def __post_init__(self) -> None:
+        if self.descriptor is not None and (np.ndim(self.descriptor) != 1 or np.size(self.descriptor) == 0):
+            raise ValueError(f"frame {self.frame}: a descriptor must be 1-D, got {np.shape(self.descriptor)}")
+
+    def to_json(self) -> dict:
+        doc = {"flight": int(self.flight), "frame": int(self.frame),
+               "bbox_xyxy": [round(float(v), 2) for v in self.bbox_xyxy], "score": round(float(self.score), 4)}
+        if self.descriptor is not None:
+            doc["descriptor"] = [round(v, DESCRIPTOR_DECIMALS) or 0 for v in np.asarray(self.descriptor).tolist()]
+        return doc
+
+    @classmethod
+    def from_json(cls, d: dict) -> DetectionRecord:
+        x1, y1, x2, y2 = (float(v) for v in d["bbox_xyxy"])
+        return cls(int(d["frame"]), (x1, y1, x2, y2), float(d["score"]), None if d.get("descriptor") is None else np.asarray(d["descriptor"], np.float32),
+                   int(d.get("flight", 0)))
+
+
+@dataclass(frozen=True, eq=False)
+class Identity:
+    """One parked car on the ground: its quadrilateral, metric size, long-axis heading and sightings."""
+
+    id: int
+    center_latlon: tuple[float, float]
+    corners_latlon: np.ndarray    # 4×2 [lat, lon], in ring order
+    length_m: float
+    width_m: float
+    heading_deg: float            # long axis, clockwise from north, [0, 180)
+    detections: list[DetectionRecord] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        lat, lon = self.center_latlon
+        return {"id": int(self.id), "center": {"lat": round(float(lat), 8), "lon": round(float(lon), 8)},
+                "corners": [[round(float(a), 8), round(float(b), 8)] for a, b in np.asarray(self.corners_latlon)],
+                "length_m": round(float(self.length_m), 3), "width_m": round(float(self.width_m), 3),
+                "heading_deg": round(float(self.heading_deg) % 180.0, 2) % 180.0,
+                "detections": [d.to_json() for d in self.detections]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Identity:
+        return cls(int(d["id"]), (float(d["center"]["lat"]), float(d["center"]["lon"])),
+                   np.asarray(d["corners"], np.float64), float(d["length_m"]), float(d["width_m"]),
+                   float(d["heading_deg"]), [DetectionRecord.from_json(x) for x in d["detections"]])
+
+
+@dataclass(eq=False)
+class IdentityDictionary:
+    """A mapping flight's identities and the encoder of their descriptors (DESIGN.md §4).
+
+    `descriptor_dim` defaults to the length of the first descriptor. `path` and `file_bytes`
+    are set by `load` (they are not part of the document). Compare dictionaries through `to_json()`.
+    """
+
+    source: dict
+    detector: dict
+    association: dict
+    encoder: dict
+    identities: list[Identity]
+    created: str = field(default_factory=utc_now)
+    descriptor_dim: int | None = None
+    path: Path | None = field(default=None, init=False, repr=False)
+    file_bytes: int | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.descriptor_dim is None:
+            first = next((d for i in self.identities for d in i.detections if d.descriptor is not None), None)
+            if first is None:
+                raise DictionaryError("descriptor_dim is needed for a dictionary without detections")
+            self.descriptor_dim = int(np.asarray(first.descriptor).size)
+
+    # -- JSON -------------------------------------------------------------------------------
+
+    def to_json(self) -> dict:
+        """The document, numbers rounded as written (a second round trip changes nothing)."""
+        return {"format": FORMAT, "version": VERSION, "created": self.created, "source": _plain(self.source),
+                "detector": _plain(self.detector), "association": _plain(self.association),
+                "encoder": self.encoder, "descriptor_dim": int(self.descriptor_dim),
+                "identities": [i.to_json() for i in self.identities]}
+
+    @classmethod
+    def from_json(cls, doc: Any) -> IdentityDictionary:
+        """Build from a parsed document, after `validate` (so a bad one never gets half-used)."""
+        validate(doc)
+        return cls(doc["source"], doc["detector"], doc["association"], doc["encoder"],
+                   [Identity.from_json(i) for i in doc["identities"]], doc["created"], int(doc["descriptor_dim"]))
+
+    def save(self, path: str | Path, overwrite: bool = False) -> Path:
+        """Validate, then write atomically: an existing file is replaced only with `overwrite` and only whole.
+
+        The file has one line per top-level key and per identity, so `grep`, `wc -l` and diffs work.
+        """
+        doc = self.to_json()
+        try:
+            validate(doc)
+        except DictionaryError as exc:
+            raise DictionaryError(f"not saving {path}: {exc}") from None
+        identities = doc.pop("identities")
+        head = ",\n".join(f"{json.dumps(k)}:{_dumps(v)}" for k, v in doc.items())
+        body = ",\n".join(_dumps(i) for i in identities)
+        with atomic_open(path, "w", overwrite=overwrite, encoding="utf-8") as fh:
+            fh.write("{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]}\n")
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> IdentityDictionary:
+        """Read a dictionary file as JSON data (never pickle); any problem is one DictionaryError line."""
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise DictionaryError(f"{path}: no such file") from None
+        except IsADirectoryError:
+            raise DictionaryError(f"{path}: is a folder, expected an identity dictionary .json file") from None
+        except OSError as exc:
+            raise DictionaryError(f"{path}: cannot read ({exc.strerror})") from None
+        try:
+            dictionary = cls.from_json(_parse(data))
+        except DictionaryError as exc:
+            raise DictionaryError(f"{path}: {exc}") from None
+        dictionary.path, dictionary.file_bytes = path, len(data)
+        return dictionary
+
+    # -- queries ----------------------------------------------------------------------------
+
+    @property
+    def sources(self) -> list[dict]:
+        """Every mapping flight, in the order detections' `flight` indexes them."""
+        return [self.source, *self.source.get("merged_from", [])]
+
+    def local_frame(self) -> LocalFrame:
+        """The metric frame all of this dictionary's geometry is computed in."""
+        origin = self.source["origin"]
+        return LocalFrame(float(origin["lat"]), float(origin["lon"]))
+
+    def centers_latlon(self) -> np.ndarray:
+        """N×2 [lat, lon] of the identities, in list order."""
+        return np.array([i.center_latlon for i in self.identities], np.float64).reshape(-1, 2)
+
+    def descriptors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N×D float32 descriptors of the encoded detections, N indices into `identities`): the k-NN index."""
+        rows = [d.descriptor for i in self.identities for d in i.detections if d.descriptor is not None]
+        owners = np.array([k for k, i in enumerate(self.identities) for d in i.detections
+                           if d.descriptor is not None], np.int64)
+        if not rows:
+            return np.zeros((0, self.descriptor_dim), np.float32), owners
+        return np.vstack(rows).astype(np.float32, copy=False), owners
+
+    def summary(self) -> dict:
+        """What `kr-dict info` reports (and `--json` prints)."""
+        n_ident = len(self.identities)
+        n_det = sum(len(i.detections) for i in self.identities)
+        frame = self.local_frame()
+        corners = np.concatenate([np.asarray(i.corners_latlon) for i in self.identities]) if n_ident else None
+        area = extent = None
+        if corners is not None:
+            e, n = frame.to_enu(corners[:, 0], corners[:, 1])
+            area = round(MultiPoint(np.column_stack([e, n])).convex_hull.area, 1)
+            extent = [round(float(np.ptp(e)), 1), round(float(np.ptp(n)), 1)]
+        summary = {
+            "created": self.created, "flight": self.source["flight"], "flights": len(self.sources),
+            "frames": sum(s["frames"] for s in self.sources),
+            "registered_frames": sum(s["registered_frames"] for s in self.sources),
+            "georef": self.source["georef"], "identities": n_ident, "detections": n_det,
+            "avg_detections": round(n_det / n_ident, 2) if n_ident else 0.0,
+            "max_detections": max((len(i.detections) for i in self.identities), default=0),
+            "descriptor_dim": int(self.descriptor_dim), "encoder": self.encoder["backbone"]["id"],
+            "encoder_layers": list(self.encoder["layers"]), "detector": self.detector["name"],
+            "iou_threshold": self.association["iou_threshold"], "area_m2": area, "extent_m": extent,
+        }
+        if self.path is not None:
+            summary.update(path=str(self.path), bytes=self.file_bytes,
+                           bytes_per_identity=round(self.file_bytes / n_ident) if n_ident else None,
+                           bytes_per_detection=round(self.file_bytes / n_det) if n_det else None)
+        return summary
+
+
+# -- geometry ---------------------------------------------------------------------------------
+
+
+def rectangle_latlon(frame: LocalFrame, center_latlon: tuple[float, float], length_m: float, width_m: float,
+                     heading_deg: float) -> np.ndarray:
+    """4×2 [lat, lon] corners (ring order) of a car-sized rectangle, its long axis at `heading_deg`."""
+    e0, n0 = frame.to_enu(*center_latlon)
+    h = math.radians(heading_deg)
+    along, across = np.array([math.sin(h), math.cos(h)]), np.array([math.cos(h), -math.sin(h)])
+    signs = np.array([(1, -1), (1, 1), (-1, 1), (-1, -1)], np.float64)
+    en = np.array([e0, n0]) + (signs[:, :1] * length_m / 2) * along + (signs[:, 1:] * width_m / 2) * across
+    lat, lon = frame.to_latlon(en[:, 0], en[:, 1])
+    return np.column_stack([lat, lon])
+
+
+# -- merging ----------------------------------------------------------------------------------
+
+
+def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5) -> IdentityDictionary:
+    """Join two mapping flights over overlapping ground into one dictionary.
+
+    Identities whose ground centres are mutual nearest neighbours within `distance_m` (in
+    `a`'s local frame) become one: detections concatenated, centre, size and heading the
+    detection-weighted means, the quad rebuilt as that rectangle. `a`'s ids are kept; `b`'s
+    other identities follow with new ids. `b`'s flights are appended to `source.merged_from`.
+    """
+    if not distance_m > 0:
+        raise DictionaryError(f"merge distance {distance_m} m must be > 0")
+    _require_same_encoder(a, b)
+    frame = a.local_frame()
+    pairs = _mutual_nearest(_enu(frame, a), _enu(frame, b), distance_m)
+    offset = len(a.sources)
+
+    def moved(identity: Identity, **changes: Any) -> Identity:
+        shifted = [replace(d, flight=d.flight + offset) for d in identity.detections]
+        return replace(identity, detections=shifted, **changes)
+
+    identities = [replace(x, detections=list(x.detections)) if k not in pairs
+                  else _join(frame, x, moved(b.identities[pairs[k]])) for k, x in enumerate(a.identities)]
+    next_id = max((x.id for x in a.identities), default=-1) + 1
+    joined = set(pairs.values())
+    rest = [y for k, y in enumerate(b.identities) if k not in joined]
+    identities += [moved(y, id=next_id + k) for k, y in enumerate(rest)]
+    b_own = {k: v for k, v in b.source.items() if k != "merged_from"}
+    source = {**a.source, "merged_from": [*a.source.get("merged_from", []), b_own, *b.source.get("merged_from", [])]}
+    return IdentityDictionary(copy.deepcopy(source), copy.deepcopy(a.detector),
+                              {**a.association, "merge_distance_m": float(distance_m)}, a.encoder, identities,
+                              descriptor_dim=a.descriptor_dim)
+
+
+def _require_same_encoder(a: IdentityDictionary, b: IdentityDictionary) -> None:
+    if _dumps(a.encoder, sort_keys=True) == _dumps(b.encoder, sort_keys=True):
+        return
+    ba, bb = a.encoder.get("backbone", {}), b.encoder.get("backbone", {})
+    if ba.get("weights_sha256") != bb.get("weights_sha256"):
+        why = f"their encoders use different backbones ({ba.get('id')} vs {bb.get('id')})"
+    elif a.encoder.get("params") != b.encoder.get("params"):
+        why = "their encoders have different parameters"
+    else:
+        why = "their encoders were fitted on different crops"
+    first, second = a.path or "the first dictionary", b.path or "the second"
+    raise DictionaryError(f"cannot merge: {why}, so their descriptors are not comparable; build {second} with "
+                          f"{first}'s encoder (kr-map FLIGHT ... --encoder-from {first})")
+
+
+def _enu(frame: LocalFrame, d: IdentityDictionary) -> np.ndarray:
+    centres = d.centers_latlon()
+    return np.column_stack(frame.to_enu(centres[:, 0], centres[:, 1])).reshape(-1, 2)
+
+
+def _mutual_nearest(pa: np.ndarray, pb: np.ndarray, distance_m: float) -> dict[int, int]:
+    """a index → b index for pairs that are each other's nearest neighbour within `distance_m`."""
+    if not len(pa) or not len(pb):
+        return {}
+    dist, to_b = cKDTree(pb).query(pa)
+    _, to_a = cKDTree(pa).query(pb)
+    return {i: int(j) for i, (d, j) in enumerate(zip(dist, to_b, strict=True)) if d <= distance_m and to_a[j] == i}
+
+
+def _join(frame: LocalFrame, x: Identity, y: Identity) -> Identity:
+    """One identity from two sightings of the same car: detection-count-weighted geometry."""
+    w = len(y.detections) / (len(x.detections) + len(y.detections))
+    ex, nx = frame.to_enu(*x.center_latlon)
+    ey, ny = frame.to_enu(*y.center_latlon)
+    centre = frame.to_latlon((1 - w) * ex + w * ey, (1 - w) * nx + w * ny)
+    length, width = (1 - w) * x.length_m + w * y.length_m, (1 - w) * x.width_m + w * y.width_m
+    axis = (1 - w) * np.exp(2j * math.radians(x.heading_deg)) + w * np.exp(2j * math.radians(y.heading_deg))
+    heading = math.degrees(np.angle(axis)) / 2 % 180.0   # headings are axes: average the doubled angles
+    return Identity(x.id, centre, rectangle_latlon(frame, centre, length, width, heading), length, width, heading,
+                    [*x.detections, *y.detections])
+
+
+# -- validation -------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=1)
+def schema() -> dict:
+    """The published JSON Schema (Draft 2020-12) of the dictionary."""
+    return json.loads(files("keyregion").joinpath(SCHEMA_RESOURCE).read_text(encoding="utf-8"))
+
+
+@lru_cache(maxsize=1)
+def _validator() -> Draft202012Validator:
+    """The schema with descriptor items left to numpy (`_check_descriptor`): jsonschema takes ~3 ms per 800 numbers."""
+    fast = copy.deepcopy(schema())
+    del fast["$defs"]["detection"]["properties"]["descriptor"]["items"]
+    return Draft202012Validator(fast)
+
+
+def validate(doc: Any) -> None:
+    """Raise DictionaryError naming the first problem (`where: what`), or return if the document is usable.
+
+    Format and version first, then finite numbers, the schema, and what the schema cannot say.
+    """
+    if not isinstance(doc, dict):
+        raise DictionaryError(f"not an identity dictionary: the JSON is {_describe(doc)}, expected an object")
+    if doc.get("format") != FORMAT:
+        raise DictionaryError(f"not a keyregion identity dictionary (format {doc.get('format')!r}, "
+                              f"expected {FORMAT!r})")
+    version = doc.get("version")
+    if isinstance(version, int) and not isinstance(version, bool) and version > VERSION:
+        raise DictionaryError(f"version: {version} is newer than this keyregion reads ({VERSION}): upgrade keyregion")
+    _check_finite(doc, [])
+    errors = list(_validator().iter_errors(doc))
+    if errors:
+        raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path))))
+    _check_semantics(doc)
+
+
+def _check_finite(value: Any, path: list) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise DictionaryError(f"{_where(path)}: {value} is not a finite number")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if k != "descriptor":   # checked with numpy
+                _check_finite(v, [*path, k])
+    elif isinstance(value, list):
+        for k, v in enumerate(value):
+            _check_finite(v, [*path, k])
+
+
+def _check_semantics(doc: dict) -> None:
+    for k, src in enumerate([doc["source"], *doc["source"].get("merged_from", [])]):
+        where = "source" if k == 0 else f"source.merged_from[{k - 1}]"
+        if src["registered_frames"] > src["frames"]:
+            raise DictionaryError(f"{where}.registered_frames: {src['registered_frames']} is more than frames "
+                                  f"{src['frames']}")
+    n_flights = 1 + len(doc["source"].get("merged_from", []))
+    encoder = doc["encoder"]
+    if encoder["format"] != ENCODER_FORMAT:
+        raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
+    if encoder["version"] != ENCODER_VERSION:
+        raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSION}")
+    identities = doc["identities"]
+    if not identities:
+        return
+    origin = doc["source"]["origin"]
+    frame = LocalFrame(float(origin["lat"]), float(origin["lon"]))
+    points = np.array([[i["center"]["lat"], i["center"]["lon"]] for i in identities]
+                      + [c for i in identities for c in i["corners"]], np.float64)
+    e, n = frame.to_enu(points[:, 0], points[:, 1])
+    centres = np.column_stack([e, n])[:len(identities)]
+    quads = np.column_stack([e, n])[len(identities):].reshape(-1, 4, 2)
+    seen: dict[int, int] = {}
+    dim = doc["descriptor_dim"]
+    for k, ident in enumerate(identities):
+        where = f"identities[{k}]"
+        if ident["id"] in seen:
+            raise DictionaryError(f"{where}.id: {ident['id']} is also identities[{seen[ident['id']]}].id")
+        seen[ident["id"]] = k
+        _check_quad(where, quads[k], centres[k])
+        if ident["width_m"] > ident["length_m"]:
+            raise DictionaryError(f"{where}.width_m: {ident['width_m']} is more than length_m {ident['length_m']} "
+                                  "(length is the long axis)")
+        frames: dict[tuple[int, int], int] = {}
+        for j, det in enumerate(ident["detections"]):
+            at = f"{where}.detections[{j}]"
+            flight = det.get("flight", 0)
+            if flight >= n_flights:
+                raise DictionaryError(f"{at}.flight: {flight}, but the dictionary has {n_flights} flight(s)")
+            if (flight, det["frame"]) in frames:
+                raise DictionaryError(f"{at}.frame: frame {det['frame']} is also detections"
+                                      f"[{frames[flight, det['frame']]}]'s; two detections of one frame are never "
+                                      "one identity")
+            frames[flight, det["frame"]] = j
+            x1, y1, x2, y2 = det["bbox_xyxy"]
+            if not (x2 > x1 and y2 > y1):
+                raise DictionaryError(f"{at}.bbox_xyxy: {det['bbox_xyxy']} needs x2 > x1 and y2 > y1")
+            if "descriptor" in det:
+                _check_descriptor(f"{at}.descriptor", det["descriptor"], dim)
+
+
+def _check_quad(where: str, quad: np.ndarray, centre: np.ndarray) -> None:
+    sides = np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)
+    if sides.min() < MIN_SIDE_M:
+        raise DictionaryError(f"{where}.corners: two corners coincide (a side of {sides.min():.3f} m)")
+    polygon = Polygon(quad)
+    hull = polygon.convex_hull.area   # a bow-tie's own area may cancel out; its hull's does not
+    if hull < 1e-3 * sides.max() ** 2:
+        raise DictionaryError(f"{where}.corners: degenerate quad ({hull:.3f} m² for sides up to {sides.max():.2f} m)")
+    if not polygon.is_valid:
+        raise DictionaryError(f"{where}.corners: the quad crosses itself (corners not in ring order?)")
+    gap = polygon.distance(Point(centre))
+    if gap > CENTRE_TOLERANCE_M:
+        raise DictionaryError(f"{where}.center: {gap:.1f} m outside its quad (corners of another car, or lat/lon "
+                              "swapped?)")
+
+
+def _check_descriptor(where: str, values: list, dim: int) -> None:
+    """The schema's `items: number` (done here, fast), then length, finiteness and unit norm."""
+    bad = next((k for k, v in enumerate(values) if type(v) not in (float, int)), None)
+    if bad is not None:
+        raise DictionaryError(f"{where}[{bad}]: {_describe(values[bad])}, expected a number")
+    if len(values) != dim:
+        raise DictionaryError(f"{where}: {len(values)} numbers, expected {dim} (descriptor_dim)")
+    x = np.asarray(values, np.float64)
+    finite = np.isfinite(x)
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise DictionaryError(f"{where}[{k}]: {values[k]} is not a finite number")
+    norm = float(np.linalg.norm(x))
+    if abs(norm - 1.0) > NORM_TOLERANCE:
+        raise DictionaryError(f"{where}: norm {norm:.4g}, expected 1 (descriptors are L2-normalised)")
+
+
+_TYPES = {"null": "null", "boolean": "a boolean", "integer": "an integer", "number": "a number", "string": "a string",
+          "array": "a list", "object": "an object"}
+
+
+def _schema_problem(error: ValidationError) -> str:
+    """One readable line for a schema error (jsonschema's own messages quote whole values)."""
+    where, kind, limit, value = _where(error.absolute_path), error.validator, error.validator_value, error.instance
+    if error.context:   # oneOf: the types it allows, or what the alternative that got furthest wanted
+        deeper = [e for e in error.context if e.validator != "type" or len(e.absolute_path) > len(error.absolute_path)]
+        if not deeper:
+            allowed = " or ".join(_TYPES[e.validator_value] for e in error.context)
+            return f"{where}: {_describe(value)}, expected {allowed}"
+        return _schema_problem(min(deeper, key=lambda e: -len(e.absolute_path)))
+    if kind == "required":
+        missing = next(k for k in limit if k not in value)
+        return f"missing key {missing!r}" if where == "(top level)" else f"{where}: missing key {missing!r}"
+    if kind == "type":
+        wanted = " or ".join(_TYPES[t] for t in ([limit] if isinstance(limit, str) else limit))
+        return f"{where}: {_describe(value)}, expected {wanted}"
+    if kind == "const":
+        return f"{where}: {_describe(value)}, expected {limit!r}"
+    if kind == "enum":
+        return f"{where}: {_describe(value)}, expected one of {', '.join(map(str, limit))}"
+    bounds = {"minimum": "≥", "maximum": "≤", "exclusiveMinimum": ">", "exclusiveMaximum": "<"}
+    if kind in bounds:
+        return f"{where}: {value} is out of range (must be {bounds[kind]} {limit})"
+    if kind in ("minItems", "maxItems"):
+        exact = error.schema.get("minItems") == error.schema.get("maxItems")
+        need = f"{limit}" if exact else f"{'at least' if kind == 'minItems' else 'at most'} {limit}"
+        return f"{where}: {len(value)} items, expected {need}"
+    if kind == "minProperties":
+        return f"{where}: empty, expected at least {limit} key(s)"
+    if kind == "minLength":
+        return f"{where}: empty string"
+    if kind == "pattern":
+        form = error.schema["examples"][0] if error.schema.get("examples") else limit
+        return f"{where}: {_describe(value)} is not in the expected form ({form})"
+    return f"{where}: {error.message[:200]}"
+
+
+def _sort_key(path) -> tuple:
+    """Document order for integer steps, key order otherwise: the 'first' problem is well defined."""
+    return tuple((0, p, "") if isinstance(p, int) else (1, 0, str(p)) for p in path)
+
+
+def _where(path) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+
+
+def _describe(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return f"the number {value}"
+    if isinstance(value, str):
+        return f"the string {value[:40]!r}" + ("…" if len(value) > 40 else "")
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    return "an object" if isinstance(value, dict) else type(value).__name__
+
+
+# -- JSON helpers -----------------------------------------------------------------------------
+
+
+def _parse(data: bytes) -> Any:
+    """JSON data or a one-line DictionaryError that says what the file is instead."""
+    if data[:1] == b"\x80":
+        raise DictionaryError("is a Python pickle, not JSON: keyregion never unpickles (it could run code); "
+                              "rebuild the dictionary with kr-map")
+    if not data.strip():
+        raise DictionaryError("is empty (an interrupted copy?)")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise DictionaryError("is not a UTF-8 JSON text file (binary data?)") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        if exc.pos >= len(text.rstrip()) - 1:
+            raise DictionaryError(f"ends early at line {exc.lineno} column {exc.colno}: truncated (an "
+                                  "interrupted write or copy?)") from None
+        raise DictionaryError(f"is not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})") from None
+    except ValueError as exc:
+        raise DictionaryError(f"is not valid JSON ({exc})") from None
+
+
+def _reject_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _dumps(value: Any, sort_keys: bool = False) -> str:
+    return json.dumps(value, separators=(",", ":"), allow_nan=False, sort_keys=sort_keys)
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays (easy to pass in from the pipeline) as JSON-ready Python values."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    return value

@@ -1,0 +1,242 @@
+"""The constant-velocity Kalman filter of kr-locate, and its lock / coast / nofix state.
+
+State [e, n, ve, vn] in metres and metres per second in a local east/north frame (filterpy).
+Two findings of the VNS report shape it:
+- the time step is the real elapsed time between calls, taken from the frame timestamps and
+  never from a nominal frame rate: frames are dropped and processing is slower than the video,
+  and a nominal dt makes the filter lag the true motion by hundreds of metres;
+- it coasts honestly: without an accepted fix it predicts on its velocity for at most
+  `coast_s` seconds, with a covariance that grows, and then says `nofix` instead of inventing
+  a position.
+Measurement noise follows the lock strength (the caller turns it into `Measurement.sigma_m`),
+so confident fixes move the state more than weak ones. A chi-square gate keeps a wrong fix
+from pulling the track away, and a re-acquisition rule keeps the gate from locking the filter
+out for good when it is the track, not the fix, that is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict as kf_predict
+
+from .errors import InputError
+from .geo import LocalFrame
+from .tracks import TrackPoint
+
+_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+def _finite(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(f"{name} must be a finite number, got {value!r}")
+
+
+def _positive(name: str, value: float, allow_zero: bool = False, allow_inf: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        raise InputError(f"{name} must be a number, got {value!r}")
+    if (value < 0 or (value == 0 and not allow_zero)) or (math.isinf(value) and not allow_inf):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise InputError(f"{name} must be {bound}{'' if allow_inf else ' and finite'}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Every knob of the track filter, with the reason for its default.
+
+    - `accel_sigma_mps2` (2.0): 1-sigma of the white acceleration the constant-velocity model
+      does not explain. A survey multirotor at 10-15 m/s turns at 1-3 m/s^2; smaller values lag
+      in turns (where the paper saw its largest deviation), larger ones pass more fix noise.
+    - `init_velocity_sigma_mps` (10.0): the velocity is unknown at the first fix and starts at
+      zero; 10 m/s covers survey speeds so the first few fixes set it quickly.
+    - `coast_s` (3.0): seconds without an accepted fix after which the status is `nofix`. At
+      ~1 fix/s (the paper's 1.17 FPS) this bridges two or three missed frames; beyond that a
+      constant-velocity guess at survey speed drifts by more than the fix error.
+    - `gate_chi2` (13.82): chi-square bound on the squared 2-D Mahalanobis distance of a fix to
+      the prediction, 99.9 % for two degrees of freedom, so a consistent fix is rejected once in
+      a thousand. `math.inf` turns the gate off.
+    - `min_gate_m` (10.0): a fix this close (metres) to the prediction is always accepted, so a
+      filter made over-confident by many fixes cannot reject fixes that are only a car length
+      off. It must stay well under the distance of a wrong match (a neighbouring car row).
+    - `reacquire_s` (3.0): when every fix for this long has been rejected, the filter, not the
+      fixes, is taken to be wrong (locked onto a bad fix, or lost the vehicle) and it
+      re-initialises on the next rejected fix. Equal to `coast_s`: once the track would have
+      lapsed to `nofix` anyway, persistent fixes deserve trust.
+    """
+
+    accel_sigma_mps2: float = 2.0
+    init_velocity_sigma_mps: float = 10.0
+    coast_s: float = 3.0
+    gate_chi2: float = 13.82
+    min_gate_m: float = 10.0
+    reacquire_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        _positive("accel_sigma_mps2", self.accel_sigma_mps2)
+        _positive("init_velocity_sigma_mps", self.init_velocity_sigma_mps)
+        _positive("coast_s", self.coast_s, allow_zero=True)
+        _positive("gate_chi2", self.gate_chi2, allow_inf=True)
+        _positive("min_gate_m", self.min_gate_m, allow_zero=True)
+        _positive("reacquire_s", self.reacquire_s, allow_zero=True)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One camera position fix in the local frame.
+
+    `sigma_m` is the 1-sigma error per horizontal axis (R = sigma_m^2 I); the caller derives it
+    from the lock strength (inliers, residuals, match probabilities).
+    """
+
+    e: float
+    n: float
+    sigma_m: float
+    heading_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        _finite("measurement e", self.e)
+        _finite("measurement n", self.n)
+        _positive("measurement sigma_m", self.sigma_m)
+        if self.heading_deg is not None:
+            _finite("measurement heading_deg", self.heading_deg)
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """The filter's answer at one time.
+
+    Position, velocity, sigma and heading are None with `nofix`: no honest estimate exists.
+    `sigma_m` is sqrt of the mean of the e and n position variances, i.e. the 1-sigma per axis
+    in the same sense as `Measurement.sigma_m`. `innovation_m` is the distance (metres) of this
+    step's measurement to the prediction, whether accepted or not; None without a measurement
+    or when the measurement started the track. `heading_deg` is the last accepted heading.
+    """
+
+    time_s: float
+    status: str
+    accepted: bool
+    e: float | None = None
+    n: float | None = None
+    ve: float | None = None
+    vn: float | None = None
+    sigma_m: float | None = None
+    innovation_m: float | None = None
+    heading_deg: float | None = None
+
+    def to_track_point(self, frame: int, local: LocalFrame, alt_m: float | None = None, matches: int = 0,
+                       inliers: int = 0) -> TrackPoint:
+        """The track record for `frame`, with the local position turned into WGS-84 by `local`."""
+        if self.e is None or self.n is None:
+            return TrackPoint(frame, self.time_s, self.status, matches=matches, inliers=inliers)
+        lat, lon = local.to_latlon(self.e, self.n)
+        return TrackPoint(frame, self.time_s, self.status, lat=lat, lon=lon, alt_m=alt_m,
+                          heading_deg=self.heading_deg, matches=matches, inliers=inliers,
+                          sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn)
+
+
+class TrackFilter:
+    """Constant-velocity Kalman filter stepped once per frame with that frame's timestamp."""
+
+    def __init__(self, config: FilterConfig | None = None) -> None:
+        self.config = config or FilterConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: the next fix starts a new track."""
+        self._kf: KalmanFilter | None = None
+        self._time: float | None = None
+        self._last_lock: float | None = None
+        self._rejecting_since: float | None = None
+        self._heading: float | None = None
+
+    def _check_time(self, time_s: float, strict: bool) -> float:
+        _finite("time_s", time_s)
+        if self._time is not None and (time_s < self._time or (strict and time_s == self._time)):
+            raise InputError(f"time_s {time_s!r} does not increase (last step was at {self._time!r}); "
+                             "frames must be given in time order with distinct timestamps")
+        return float(time_s)
+
+    def _motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = Q_discrete_white_noise(dim=2, dt=dt, var=self.config.accel_sigma_mps2**2, block_size=2,
+                                   order_by_dim=False)
+        return f, q
+
+    def predict(self, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Predicted mean (e, n) and its 2x2 covariance at `time_s`, leaving the filter unchanged.
+
+        For the caller to gate candidate fixes; None before the first fix (nothing to gate on).
+        """
+        time_s = self._check_time(time_s, strict=False)
+        if self._kf is None:
+            return None
+        x, p = self._kf.x, self._kf.P
+        if time_s > self._time:
+            f, q = self._motion(time_s - self._time)
+            x, p = kf_predict(x, p, F=f, Q=q)
+        return x[:2].copy(), p[:2, :2].copy()
+
+    def accepts(self, time_s: float, measurement: Measurement) -> bool:
+        """Whether `step(time_s, measurement)` would pass the gate (re-acquisition aside)."""
+        prediction = self.predict(time_s)
+        return prediction is None or self._gate(measurement, *prediction)[0]
+
+    def _gate(self, m: Measurement, mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float]:
+        """(accepted, innovation distance in metres) of `m` against a prediction."""
+        y = np.array([m.e, m.n]) - mean
+        s = cov + np.eye(2) * m.sigma_m**2
+        d2 = float(y @ np.linalg.solve(s, y))
+        dist = float(np.hypot(*y))
+        return d2 <= self.config.gate_chi2 or dist <= self.config.min_gate_m, dist
+
+    def _start(self, m: Measurement) -> None:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.x = np.array([m.e, m.n, 0.0, 0.0])
+        v2 = self.config.init_velocity_sigma_mps**2
+        kf.P = np.diag([m.sigma_m**2, m.sigma_m**2, v2, v2])
+        kf.H = _H.copy()
+        self._kf = kf
+        self._heading = m.heading_deg
+
+    def step(self, time_s: float, measurement: Measurement | None) -> FilterState:
+        """Advance to `time_s` (strictly after the previous step) and fuse `measurement` if it passes."""
+        time_s = self._check_time(time_s, strict=True)
+        accepted, innovation = False, None
+        if self._kf is None:
+            if measurement is not None:
+                self._start(measurement)
+                accepted = True
+        else:
+            f, q = self._motion(time_s - self._time)
+            self._kf.predict(F=f, Q=q)
+            if measurement is not None:
+                accepted, innovation = self._gate(measurement, self._kf.x[:2], self._kf.P[:2, :2])
+                if accepted:
+                    self._kf.update(np.array([measurement.e, measurement.n]), R=np.eye(2) * measurement.sigma_m**2)
+                    if measurement.heading_deg is not None:
+                        self._heading = measurement.heading_deg
+                elif self._rejecting_since is None:
+                    self._rejecting_since = time_s
+                elif time_s - self._rejecting_since >= self.config.reacquire_s:
+                    self._start(measurement)
+                    accepted = True
+        self._time = time_s
+        if accepted:
+            self._last_lock, self._rejecting_since = time_s, None
+            status = "lock"
+        elif self._last_lock is not None and time_s - self._last_lock <= self.config.coast_s:
+            status = "coast"
+        else:
+            status = "nofix"
+        if status == "nofix":
+            return FilterState(time_s, status, accepted, innovation_m=innovation)
+        x, p = self._kf.x, self._kf.P
+        return FilterState(time_s, status, accepted, e=float(x[0]), n=float(x[1]), ve=float(x[2]), vn=float(x[3]),
+                           sigma_m=math.sqrt((p[0, 0] + p[1, 1]) / 2.0), innovation_m=innovation,
+                           heading_deg=self._heading)
+
