@@ -17,6 +17,10 @@ $(BIN)/.installed: pyproject.toml constraints.txt Makefile
 
 demo: $(BIN)/.installed
 	$(BIN)/kr-sim paper $(DEMO) --overwrite
+	$(BIN)/kr-map $(DEMO)/fp1_300ft --map $(DEMO)/world/map.tif --index $(DEMO)/map_index.npz \
+	    -o $(DEMO)/dictionary.json --overwrite
+	$(BIN)/kr-locate $(DEMO)/fp2_300ft --dictionary $(DEMO)/dictionary.json --map $(DEMO)/world/map.tif \
+	    --truth $(DEMO)/fp2_300ft/truth.csv -o $(DEMO)/track_300ft.csv --overwrite
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

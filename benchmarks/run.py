@@ -161,15 +161,122 @@ def detection_section(work: Path) -> list[str]:
     return lines + [""]
 
 
-def main(target: str) -> None:
+def pipeline_section(work: Path) -> list[str]:
+    """kr-map on Flight Path #1 and kr-locate on Flight Path #2 (200 ft, 300 ft): the paper's pipeline."""
+    from keyregion.association import associate
+    from keyregion.dictionary import IdentityDictionary
+    from keyregion.evaluation import flight_cars, identity_scores
+    from keyregion.flight import Flight
+    from keyregion.mapping import MappingConfig, ground_detections, supported
+    from keyregion.detection import ModelDetections, SliceConfig, make_detection_model
+    from keyregion.geo import ReferenceMap
+    from keyregion.georeference import flight_georeferencer
+
+    setup = work / "paper0"
+    if not setup.exists():
+        kr("kr-sim", "paper", str(setup))
+    ref_map, dictionary = setup / "world" / "map.tif", work / "fp1.json"
+    index = work / "map_index.npz"
+    start = time.perf_counter()
+    kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(work / "index_only.json"))
+    first = time.perf_counter() - start  # includes building the map index
+    m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(dictionary),
+           "--png", str(IMG / "identities_fp1.png"))
+    d = IdentityDictionary.load(dictionary)
+    frame = d.local_frame()
+    cars, seen = flight_cars(setup / "fp1_300ft")
+    cars_en = np.column_stack(frame.to_enu(np.array([c["lat"] for c in cars]), np.array([c["lon"] for c in cars])))
+    centres = d.centers_latlon()
+    s = identity_scores(np.column_stack(frame.to_enu(centres[:, 0], centres[:, 1])), cars_en, seen)
+    st = m["stage_seconds"]
+    lines = ["## Mapping: `kr-map` on Flight Path #1 (300 ft, keypoint georeferencing)", "",
+             f"Command: `kr-map fp1_300ft --map world/map.tif -o fp1.json` (defaults: IoU {MappingConfig().iou_threshold}, "
+             f"support {MappingConfig().min_support}, {MappingConfig().views_per_identity} encoded views per identity).", "",
+             "| what | value |", "|---|---|",
+             f"| frames georeferenced | {m['registered_frames']}/{m['frames']} |",
+             f"| detections → identities | {m['detections']} → {m['identities']} ({m['avg_detections']} per identity) |",
+             f"| identity precision / recall (1.5 m, one identity per car) | {s.precision:.3f} / {s.recall:.3f} "
+             f"({s.correct} correct, {s.duplicates} duplicates, {s.unmatched} on no car; {s.seen_cars} cars seen whole) |",
+             f"| ground-centre error, mean / median | {s.mean_center_error_m:.3f} m / {s.median_center_error_m:.3f} m |",
+             f"| wall time | {m['seconds']:.1f} s ({m['fps']:.2f} frames/s); first run with the map index build {first:.1f} s |",
+             "| per stage (s) | " + ", ".join(f"{k} {v:.1f}" for k, v in st.items()) + " |",
+             f"| dictionary size | {m['bytes'] / 1e6:.1f} MB, {m['bytes'] / m['identities'] / 1e3:.1f} kB per identity |",
+             "", "![identities](img/identities_fp1.png)", ""]
+    # Table 1: the IoU sweep, from one georeference + detection pass
+    flight = Flight.open(setup / "fp1_300ft")
+    georef = flight_georeferencer("keypoints", flight, ReferenceMap.open(ref_map), index)
+    source = ModelDetections(make_detection_model("builtin"), SliceConfig())
+    georefs, found, _ = ground_detections(flight, georef, source, progress=False)
+    lines += ["Table 1 (paper: IoU threshold → identities, detections per identity), with identity precision and "
+              "recall against the simulator's cars; 'raw' is the association alone, 'kept' after the support filter.", "",
+              "| IoU | raw identities | raw det./identity | kept identities | kept det./identity | precision | recall |",
+              "|---|---|---|---|---|---|---|"]
+    for thr in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8):
+        raw = associate(found, thr)
+        kept = supported(raw, georefs, flight.camera, MappingConfig(iou_threshold=thr))
+        sc = identity_scores(np.array([i.center_en for i in kept]), cars_en, seen)
+        lines.append(f"| {thr} | {len(raw)} | {len(found) / len(raw):.2f} | {len(kept)} | "
+                     f"{np.mean([len(i.members) for i in kept]):.2f} | {sc.precision:.3f} | {sc.recall:.3f} |")
+    lines += ["", "## Localization: `kr-locate` key-region mode on Flight Path #2", "",
+              "Command: `kr-locate fp2_XXXft --dictionary fp1.json --truth fp2_XXXft/truth.csv` (defaults). Error is "
+              "the ground distance from the filtered track to the true camera position, over frames with a position.", "",
+              "| flight | frames | lock rate | mean error | median | RMSE | max | frames/s | per frame: detect / encode / match / pose |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for name in ("fp2_300ft", "fp2_200ft"):
+        out = work / f"{name}.csv"
+        t = kr("kr-locate", str(setup / name), "--dictionary", str(dictionary), "--map", str(ref_map), "-o", str(out),
+               "--truth", str(setup / name / "truth.csv"))
+        st = t["stage_seconds"]
+        lines.append(f"| {name[4:7]} ft | {t['frames']} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | "
+                     f"{t['median_error_m']:.2f} m | {t['rmse_m']:.2f} m | {t['max_error_m']:.2f} m | {t['fps']:.2f} | "
+                     f"{st['detect']:.2f} / {st['encode']:.2f} / {st['match']:.3f} / {st['pose']:.3f} s |")
+        for png in (out.with_suffix(".png"), out.with_name(out.stem + "_errors.png")):
+            save_png(IMG / f"{name}_{png.stem.split('_')[-1]}.png", cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB))
+    lines += ["", "Paper (Table 2/3): 2.23 m at 300 ft, 3.36 m at 200 ft, 1.17 FPS.", "",
+              "| 300 ft track | 300 ft error over time |", "|---|---|",
+              "| ![track](img/fp2_300ft_track.png) | ![errors](img/fp2_300ft_errors.png) |", ""]
+    return lines
+
+
+SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section}
+
+
+def _splice(old: str, new_lines: list[str]) -> str:
+    """Replace the sections (## headings) that `new_lines` holds, keeping the others as they were."""
+    def blocks(text: str) -> list[str]:
+        out: list[str] = []
+        for line in text.splitlines():
+            if line.startswith("## ") or not out:
+                out.append("")
+            out[-1] += line + "\n"
+        return out
+    new_blocks = {b.splitlines()[0]: b for b in blocks("\n".join(new_lines)) if b.startswith("## ")}
+    kept = [new_blocks.pop(b.splitlines()[0], b) for b in blocks(old)]
+    return "".join(kept + list(new_blocks.values()))
+
+
+def main(target: str, only: list[str]) -> None:
+    """Regenerate every section, or only the named ones (the others stay as they were)."""
+    names = only or list(SECTIONS)
     with tempfile.TemporaryDirectory(prefix="kr-bench-") as tmp:
-        body = simulator_section(Path(tmp))
-        body += detection_section(Path(tmp))
-    head = ["# Benchmarks", "", "Regenerated by `make benchmark` (`python benchmarks/run.py docs/BENCHMARKS.md`).",
-            f"Machine: {machine()}.", f"Date: {time.strftime('%Y-%m-%d')}.", ""]
-    Path(target).write_text("\n".join(head + body) + "\n")
+        body = [line for name in names for line in SECTIONS[name](Path(tmp))]
+    head = ["# Benchmarks", "", "Regenerated by `make benchmark` (`python benchmarks/run.py docs/BENCHMARKS.md`; "
+            "`--only pipeline` redoes one section).", f"Machine: {machine()}.", f"Date: {time.strftime('%Y-%m-%d')}.", ""]
+    path = Path(target)
+    if only and path.exists():
+        spliced = _splice(path.read_text(), body)
+        text = "\n".join(head) + "\n" + spliced[spliced.index("\n## ") + 1:]  # a fresh header
+    else:
+        text = "\n".join(head + body) + "\n"
+    path.write_text(text)
     print(f"wrote {target}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else str(ROOT / "docs" / "BENCHMARKS.md"))
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("target", nargs="?", default=str(ROOT / "docs" / "BENCHMARKS.md"))
+    parser.add_argument("--only", action="append", choices=list(SECTIONS), help="regenerate only this section")
+    args = parser.parse_args()
+    main(args.target, args.only or [])

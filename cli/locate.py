@@ -14,7 +14,7 @@ from keyregion.errors import InputError
 from keyregion.filtering import FilterConfig
 from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
-from keyregion.localization import KeypointLocalizer, KeyRegionLocalizer, LocateConfig, locate_flight, stage_seconds
+from keyregion.localization import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, LocateConfig, locate_flight, stage_seconds
 from keyregion.matchers import MATCHERS
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
 from keyregion.plots import plot_errors, plot_track
@@ -40,6 +40,13 @@ def _latlon(ctx, param, value):
     return lat, lon
 
 
+def keypoint_localizer(engine, flight, ref_map, index_path, frame, quiet) -> KeypointLocalizer:
+    if ref_map is None:
+        raise click.UsageError(f"{engine} keypoints match against a reference map: pass --map MAP")
+    index = MapIndex.open_or_build(ref_map, index_path, MATCHERS[engine].from_options(), progress=not quiet)
+    return KeypointLocalizer(ref_map, index, flight.camera, frame=frame)
+
+
 @click.command(help=__doc__)
 @click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
 @click.option("--dictionary", "dictionary_path", type=click.Path(path_type=Path),
@@ -47,6 +54,8 @@ def _latlon(ctx, param, value):
 @click.option("--mode", type=click.Choice(MODES), default="key-region", show_default=True,
               help="key-region (cars against the dictionary) or a keypoint engine against --map.")
 @click.option("--map", "map_path", type=click.Path(path_type=Path), help="Reference map (keypoint modes; plots).")
+@click.option("--fallback", type=click.Choice(sorted(MATCHERS)),
+              help="Key-region mode: where too few cars are in view, localize by this keypoint engine against --map.")
 @click.option("--index", "index_path", type=click.Path(path_type=Path),
               help="Map index file (kr-index); built and saved here when missing.")
 @click.option("-o", "--output", type=click.Path(path_type=Path),
@@ -70,7 +79,7 @@ def _latlon(ctx, param, value):
 @overwrite_option
 @quiet_option
 @json_option
-def locate(flight_path, dictionary_path, mode, map_path, index_path, output, truth_path, k, prob_threshold,
+def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, output, truth_path, k, prob_threshold,
            init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector, detections, model_path, config_path, classes, confidence, slice_size,
            overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, overwrite, quiet,
            as_json) -> None:
@@ -88,11 +97,11 @@ def locate(flight_path, dictionary_path, mode, map_path, index_path, output, tru
                                        LocateConfig(k=k, prob_threshold=prob_threshold), backbone_weights)
         source = detection_source(flight, detector, detections, model_path, config_path, classes, confidence,
                                   slice_size, overlap, standard_pred, postprocess, match_metric, match_threshold)
+        if fallback:
+            localizer = FallbackLocalizer(localizer, keypoint_localizer(fallback, flight, ref_map, index_path,
+                                                                        localizer.frame, quiet))
     else:
-        if ref_map is None:
-            raise click.UsageError(f"--mode {mode} matches against a reference map: pass --map MAP")
-        index = MapIndex.open_or_build(ref_map, index_path, MATCHERS[mode].from_options(), progress=not quiet)
-        localizer, source = KeypointLocalizer(ref_map, index, flight.camera), None
+        localizer, source = keypoint_localizer(mode, flight, ref_map, index_path, None, quiet), None
     init_en = localizer.frame.to_enu(*init_latlon) if init_latlon else None
     if mavlink_url:
         parse_url(mavlink_url)  # a bad URL fails before any frame is processed
@@ -118,7 +127,7 @@ def locate(flight_path, dictionary_path, mode, map_path, index_path, output, tru
             raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
     paths = {"track": write_track_csv(output, points), "geojson": write_geojson(output.with_suffix(".geojson"), points),
              "gpx": write_gpx(output.with_suffix(".gpx"), points)}
-    identities = localizer.dictionary.centers_latlon() if mode == "key-region" else None
+    identities = dictionary.centers_latlon() if mode == "key-region" else None
     paths["png"] = plot_track(output.with_suffix(".png"), points, truth, ref_map, identities)
     if truth is not None:
         paths["errors_png"] = plot_errors(output.with_name(output.stem + "_errors.png"), points)

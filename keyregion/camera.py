@@ -251,3 +251,21 @@ def ground_point_below(pose: Pose) -> np.ndarray:
 def optical_axis_ground_point(intr: Intrinsics, pose: Pose) -> np.ndarray:
     """Ground (e, n) seen at the principal point; it drifts from the nadir when the camera tilts."""
     return image_to_ground(intr, pose, (intr.cx, intr.cy))
+
+
+def pose_from_ground_homography(intr: Intrinsics, ground_to_image: np.ndarray,
+                                visible_en: npt.ArrayLike = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centre (e, n, height) and rotation (camera from ENU) of a ground → image homography.
+
+    Planar pose (Zhang 2000): K⁻¹H = s [r1 r2 t]; the scale comes from |r1| = |r2| = 1, the
+    sign from a ground point the camera sees (`visible_en`) lying in front of it, and the
+    nearest rotation from an SVD. A homography also carries the tilt that an IMU did not log.
+    """
+    b = np.linalg.inv(intr.K) @ ground_to_image
+    b = b / math.sqrt(np.linalg.norm(b[:, 0]) * np.linalg.norm(b[:, 1]))
+    if (b @ np.array([*np.asarray(visible_en, float), 1.0]))[2] < 0:
+        b = -b
+    u, _, vt = np.linalg.svd(np.column_stack([b[:, 0], b[:, 1], np.cross(b[:, 0], b[:, 1])]))
+    rot = u @ vt
+    centre = -rot.T @ b[:, 2]
+    return np.array([centre[0], centre[1], abs(centre[2])]), rot

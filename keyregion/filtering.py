@@ -89,13 +89,17 @@ class Measurement:
     """One camera position fix in the local frame.
 
     `sigma_m` is the 1-sigma error per horizontal axis (R = sigma_m^2 I); the caller derives it
-    from the lock strength (inliers, residuals, match probabilities).
+    from the lock strength (inliers, residuals, match probabilities). A `trusted` fix (one so
+    well supported that it cannot be a wrong lock, e.g. many mutually consistent landmarks)
+    is never gated out: when it falls outside the gate it is the prediction that is wrong (a
+    sharp turn while coasting), and the track restarts on the fix.
     """
 
     e: float
     n: float
     sigma_m: float
     heading_deg: float | None = None
+    trusted: bool = False
 
     def __post_init__(self) -> None:
         _finite("measurement e", self.e)
@@ -207,7 +211,8 @@ class TrackFilter:
         """Advance to `time_s` (strictly after the previous step) and fuse `measurement` if it passes."""
         time_s = self._check_time(time_s, strict=True)
         accepted, innovation = False, None
-        if self._kf is None:
+        lapsed = self._last_lock is not None and time_s - self._last_lock > self.config.coast_s
+        if self._kf is None or lapsed:  # no track, or one that already said nofix: nothing to gate on
             if measurement is not None:
                 self._start(measurement)
                 accepted = True
@@ -220,6 +225,9 @@ class TrackFilter:
                     self._kf.update(np.array([measurement.e, measurement.n]), R=np.eye(2) * measurement.sigma_m**2)
                     if measurement.heading_deg is not None:
                         self._heading = measurement.heading_deg
+                elif measurement.trusted:
+                    self._start(measurement)
+                    accepted = True
                 elif self._rejecting_since is None:
                     self._rejecting_since = time_s
                 elif time_s - self._rejecting_since >= self.config.reacquire_s:

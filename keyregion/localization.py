@@ -12,8 +12,11 @@
    rotated by the unknown heading. Ground = C + h·R(ψ)·p is then a similarity whose
    translation C is the point straight below the camera, its scale h the height and its
    rotation ψ the heading: RANSAC fits it from 2 matches up. With `pnp_min_inliers` or more
-   inliers the full camera pose is solved (PnP on the ground plane with the intrinsics),
-   which also finds a camera tilt nobody logged; it is kept when it explains the matches.
+   inliers the full camera pose is also solved (PnP on the ground plane with the
+   intrinsics). It is used only when it finds the camera tilted `pnp_min_tilt_deg` or more
+   from what the IMU says (a mount tilt nobody logged): at nadir, PnP's own tilt trades off
+   against position and its fixes were 3× worse than the IMU-rectified similarity (mean
+   1.26 m vs 0.40 m on the 300 ft benchmark flight).
 4. Priors that need no GPS: the barometric height bounds the similarity's scale and the
    compass its rotation; once the filter is locked, only identities near its prediction are
    searched. Telemetry lat/lon and truth never reach this module.
@@ -33,14 +36,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .camera import Intrinsics, Pose, rotation_enu_from_camera
+from .camera import Intrinsics, Pose, pose_from_ground_homography, rotation_enu_from_camera
 from .detection.sliced import Detection
 from .dictionary import IdentityDictionary
 from .encoders import OmniModeler
 from .errors import InputError
 from .filtering import FilterConfig, Measurement, TrackFilter
 from .flight import Flight, TelemetryRow, frame_name
-from .geo import ReferenceMap
+from .geo import LocalFrame, ReferenceMap
 from .registration import MapIndex, Registrar, RegistrarConfig, Tracker, camera_position
 from .tracks import TrackPoint
 
@@ -53,10 +56,16 @@ class LocateConfig:
     `ransac_threshold_m` 1.0: identity centres are good to ~0.2 m and box centres to ~1 px
     (0.1 m at 300 ft), but a car's roof sits 1.5 m above the ground plane it is mapped on.
     `max_queries` 32: the highest-scoring cars of a frame are enough for a pose, and encoding
-    is the expensive stage. `scale_tolerance` 0.25: the similarity's height against the
+    is the expensive stage. `pnp_min_tilt_deg` 5: see the module docstring. `sigma_floor_m`
+    0.5: the fix error that more matches do not remove (IMU attitude, identity centres);
+    measured fixes were 0.4 m off on average at 300 ft. `trusted_inliers` 10: a fix this well
+    supported passes the filter's gate (a wrong lock would need ten cars to agree by chance).
+    `scale_tolerance` 0.25: the similarity's height against the
     barometer's. `heading_tolerance_deg` 30: a compass is off by a few degrees, a wrong
     fit by anything. `search_margin_m` 15: once locked, identities within the predicted
-    footprint plus this (and 3 sigma) are searched.
+    footprint plus this (and 3 sigma) are searched. `guide_margin_m` 2: how far from its
+    predicted ground point (plus 3 sigma) a car's identity may be in guided matching, a
+    little less than the spacing of parked cars.
     """
 
     k: int = 5
@@ -66,10 +75,13 @@ class LocateConfig:
     ransac_threshold_m: float = 1.0
     ransac_iterations: int = 2000
     pnp_min_inliers: int = 8
+    pnp_min_tilt_deg: float = 5.0
     scale_tolerance: float = 0.25
     heading_tolerance_deg: float | None = 30.0
     search_margin_m: float = 15.0
+    guide_margin_m: float = 2.0
     sigma_floor_m: float = 0.5
+    trusted_inliers: int = 10
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -86,13 +98,15 @@ class LocateConfig:
 
 @dataclass(frozen=True)
 class Match:
-    """A detection re-identified as a dictionary identity."""
+    """A detection re-identified as a dictionary identity (by appearance, or `guided` by the
+    predicted position)."""
 
     detection: int
     identity: int
     probability: float
     image_uv: tuple[float, float]
     ground_en: tuple[float, float]
+    guided: bool = False
 
 
 @dataclass(frozen=True)
@@ -112,6 +126,7 @@ class Fix:
     model: str = ""
     strength: float = 0.0
     sigma_m: float = math.nan
+    trusted: bool = False
     seconds: dict | None = None
 
 
@@ -181,10 +196,40 @@ class KeyRegionLocalizer:
 
     # -- the fix ---------------------------------------------------------------------------
 
+    def guided(self, descriptors: np.ndarray, uv: np.ndarray, row: TelemetryRow, near_en: tuple[float, float],
+               near_sigma_m: float, heading_deg: float) -> list[tuple[int, int, float]]:
+        """Matches predicted by geometry: each car's ground point under the predicted pose (the
+        filter's position, its last heading, the barometer's height), and of the identities
+        within reach of it the one whose views it resembles most. Where near-identical cars
+        defeat the k-NN vote, position tells them apart; RANSAC still has the last word."""
+        if not row.alt_m or row.alt_m <= 0:
+            return []
+        cfg = self.config
+        offsets = rectified_offsets(self.camera, uv, row.roll_deg or 0.0, row.pitch_deg or 0.0)
+        psi = math.radians(heading_deg)
+        turn = np.array([[math.cos(psi), math.sin(psi)], [-math.sin(psi), math.cos(psi)]])
+        predicted = np.asarray(near_en) + row.alt_m * offsets @ turn.T
+        reach = cfg.guide_margin_m + 3.0 * near_sigma_m
+        best: dict[int, tuple[int, float, float]] = {}  # identity -> (query, probability, similarity)
+        for q, point in enumerate(predicted):
+            near = np.flatnonzero(np.linalg.norm(self.centers - point, axis=1) <= reach)
+            views = np.isin(self.owners, near)
+            if not views.any():
+                continue
+            sim = self.vectors[views] @ descriptors[q]
+            ident, value = int(self.owners[views][int(np.argmax(sim))]), float(sim.max())
+            if ident not in best or value > best[ident][2]:
+                best[ident] = (q, 1.0 / len(near), value)
+        return sorted((q, ident, p) for ident, (q, p, _) in best.items())
+
+    # -- the fix ---------------------------------------------------------------------------
+
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
-               near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0) -> Fix:
+               near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0,
+               near_heading_deg: float | None = None) -> Fix:
         """The camera's ground position in this frame. `row` gives only height and attitude
-        (baro, IMU, compass); `near_en` is the filter's own prediction, never GPS."""
+        (baro, IMU, compass); `near_en` and `near_heading_deg` are the filter's own prediction,
+        never GPS."""
         cfg, times = self.config, {}
         start = time.perf_counter()
         dets = sorted(detections, key=lambda d: -d.score)[: cfg.max_queries]
@@ -196,7 +241,15 @@ class KeyRegionLocalizer:
         times["encode"] = time.perf_counter() - start
         start = time.perf_counter()
         matched = self.match(descriptors, self._candidates(near_en, near_sigma_m, row.alt_m))
-        matches = [Match(q, i, p, dets[q].center, tuple(self.centers[i])) for q, i, p in matched]
+        if near_en is not None and near_heading_deg is not None:
+            uv = np.array([d.center for d in dets])
+            taken = {q for q, _, _ in matched} | {-1 - i for _, i, _ in matched}  # one-to-one with k-NN's
+            guided = [m for m in self.guided(descriptors, uv, row, near_en, near_sigma_m, near_heading_deg)
+                      if m[0] not in taken and -1 - m[1] not in taken]
+        else:
+            guided = []
+        matches = [Match(q, i, p, dets[q].center, tuple(self.centers[i]), g)
+                   for g, found in ((False, matched), (True, guided)) for q, i, p in found]
         times["match"] = time.perf_counter() - start
         start = time.perf_counter()
         fix = self._pose(matches, row, len(detections))
@@ -210,34 +263,50 @@ class KeyRegionLocalizer:
             return Fix(False, f"{len(matches)} re-identified cars", **base)
         uv = np.array([m.image_uv for m in matches])
         ground = np.array([m.ground_en for m in matches])
+        level = self._similarity(uv, ground, row)
+        tilted = self._tilted(uv, ground, row) if len(matches) >= cfg.pnp_min_inliers else None
+        # a tilted pose must explain clearly more cars, or the same cars clearly better
+        if tilted is not None and (level is None or not level.ok or tilted.inliers >= 1.25 * level.inliers + 1
+                                   or (tilted.inliers >= level.inliers and tilted.residual_m <= 0.5 * level.residual_m)):
+            fix = tilted
+        elif level is not None:
+            fix = level
+        else:
+            return Fix(False, "no consistent geometry", **base)
+        if not fix.ok:
+            return Fix(**{**fix.__dict__, **base})
+        k = fix.inliers
+        # attitude and map errors do not average out over matches; the residual's share does
+        sigma = math.hypot(cfg.sigma_floor_m, fix.residual_m * math.sqrt(2.0 / k))
+        strength = round(k / (k + 3.0) * math.exp(-fix.residual_m / (2 * cfg.ransac_threshold_m)), 4)
+        # a fix guided matches helped make checks a prediction, so only appearance makes it trusted
+        by_appearance = sum(not m.guided for m in matches)
+        return Fix(**{**fix.__dict__, **base, "strength": strength, "sigma_m": sigma,
+                      "trusted": min(k, by_appearance) >= cfg.trusted_inliers})
+
+    def _similarity(self, uv: np.ndarray, ground: np.ndarray, row: TelemetryRow) -> Fix | None:
+        """The IMU-rectified similarity (a level camera at the IMU's attitude), by RANSAC."""
+        cfg = self.config
         offsets = rectified_offsets(self.camera, uv, row.roll_deg or 0.0, row.pitch_deg or 0.0)
         cv2.setRNGSeed(cfg.seed)
         model, mask = cv2.estimateAffinePartial2D(offsets, ground, method=cv2.RANSAC,
                                                   ransacReprojThreshold=cfg.ransac_threshold_m,
                                                   maxIters=cfg.ransac_iterations, confidence=0.999)
         if model is None:
-            return Fix(False, "no consistent geometry", **base)
+            return None
         inliers = mask.ravel().astype(bool)
         scale = math.hypot(model[0, 0], model[1, 0])
         heading = (-math.degrees(math.atan2(model[1, 0], model[0, 0]))) % 360.0
         problem = self._implausible(scale, heading, row, int(inliers.sum()))
         if problem:
-            return Fix(False, problem, inliers=int(inliers.sum()), **base)
-        e, n = float(model[0, 2]), float(model[1, 2])
+            return Fix(False, problem, inliers=int(inliers.sum()))
         pred = offsets[inliers] @ model[:, :2].T + model[:, 2]
         residual = float(np.sqrt(np.mean(np.sum((pred - ground[inliers]) ** 2, axis=1))))
-        fix_model = "similarity"
-        if inliers.sum() >= cfg.pnp_min_inliers:
-            pnp = self._pnp(uv[inliers], ground[inliers], e, n, scale, heading, row)
-            if pnp is not None and pnp[3] <= residual * 1.5 + 0.1:
-                e, n, scale, residual, fix_model = *pnp, "pnp"
-        k = int(inliers.sum())
-        sigma = math.hypot(cfg.sigma_floor_m, residual) * math.sqrt(2.0 / k)
-        return Fix(True, "", e, n, scale, heading, inliers=k, residual_m=residual, model=fix_model,
-                   strength=round(k / (k + 3.0) * math.exp(-residual / (2 * cfg.ransac_threshold_m)), 4),
-                   sigma_m=sigma, **base)
+        return Fix(True, "", float(model[0, 2]), float(model[1, 2]), scale, heading, inliers=int(inliers.sum()),
+                   residual_m=residual, model="similarity")
 
     def _implausible(self, scale: float, heading: float, row: TelemetryRow, inliers: int) -> str:
+        """Why a fit contradicts what needs no GPS (barometer, compass), or ''."""
         cfg = self.config
         if inliers < cfg.min_inliers:
             return f"{inliers} consistent cars (< {cfg.min_inliers})"
@@ -251,26 +320,38 @@ class KeyRegionLocalizer:
                 return f"heading {heading:.0f}° disagrees with the compass's {row.heading_deg:.0f}°"
         return ""
 
-    def _pnp(self, uv: np.ndarray, ground: np.ndarray, e: float, n: float, height: float, heading: float,
-             row: TelemetryRow) -> tuple[float, float, float, float] | None:
-        """Full pose on the ground plane from the similarity's start: (e, n, height, residual m)."""
-        pose = Pose(e, n, height, heading, row.roll_deg or 0.0, row.pitch_deg or 0.0)
-        r_ce = rotation_enu_from_camera(pose).T
-        rvec, _ = cv2.Rodrigues(r_ce)
-        tvec = -r_ce @ pose.position
-        obj = np.column_stack([ground, np.zeros(len(ground))])
-        ok, rvec, tvec = cv2.solvePnP(obj, uv.astype(np.float64), self.camera.K, None, rvec, tvec.reshape(3, 1),
-                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    def _tilted(self, uv: np.ndarray, ground: np.ndarray, row: TelemetryRow) -> Fix | None:
+        """The full camera pose, for a camera tilted away from what the IMU says (an unlogged
+        mount tilt): a RANSAC homography, decomposed with the intrinsics, refined by PnP on
+        its inliers. None unless it finds a tilt of `pnp_min_tilt_deg` or more."""
+        cfg = self.config
+        cv2.setRNGSeed(cfg.seed)
+        hom, mask = cv2.findHomography(uv, ground, cv2.RANSAC, cfg.ransac_threshold_m,
+                                       maxIters=cfg.ransac_iterations, confidence=0.999)
+        if hom is None or mask.sum() < cfg.pnp_min_inliers or abs(np.linalg.det(hom)) < 1e-12:
+            return None
+        inliers = mask.ravel().astype(bool)
+        obj = np.column_stack([ground[inliers], np.zeros(int(inliers.sum()))])
+        centre, rot = pose_from_ground_homography(self.camera, np.linalg.inv(hom), ground[inliers].mean(axis=0))
+        rvec, _ = cv2.Rodrigues(rot)
+        ok, rvec, tvec = cv2.solvePnP(obj, uv[inliers].astype(np.float64), self.camera.K, None, rvec,
+                                      (-rot @ centre).reshape(3, 1), useExtrinsicGuess=True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok:
             return None
         rot, _ = cv2.Rodrigues(rvec)
         centre = (-rot.T @ tvec).ravel()
-        if centre[2] <= 0:
+        forward = rot.T @ np.array([0.0, -1.0, 0.0])  # the image's up is the airframe's forward
+        heading = math.degrees(math.atan2(forward[0], forward[1])) % 360.0
+        imu = rotation_enu_from_camera(Pose(0.0, 0.0, 1.0, heading, row.roll_deg or 0.0, row.pitch_deg or 0.0))
+        tilt = math.degrees(math.acos(np.clip(rot[2] @ imu[:, 2], -1.0, 1.0)))  # optical axes in ENU
+        if tilt < cfg.pnp_min_tilt_deg or centre[2] <= 0 or self._implausible(centre[2], heading, row,
+                                                                              int(inliers.sum())):
             return None
-        # residual on the ground: reprojection error scaled by the ground resolution
         proj, _ = cv2.projectPoints(obj, rvec, tvec, self.camera.K, None)
-        px = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - uv) ** 2, axis=1))))
-        return float(centre[0]), float(centre[1]), float(centre[2]), px * centre[2] / self.camera.fx
+        px = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - uv[inliers]) ** 2, axis=1))))
+        return Fix(True, "", float(centre[0]), float(centre[1]), float(centre[2]), heading,
+                   inliers=int(inliers.sum()), residual_m=px * centre[2] / self.camera.fx, model="pnp")
 
 
 class KeypointLocalizer:
@@ -280,12 +361,13 @@ class KeypointLocalizer:
     needs_detections = False
 
     def __init__(self, ref_map: ReferenceMap, index: MapIndex, camera: Intrinsics,
-                 config: RegistrarConfig | None = None) -> None:
-        self.ref_map, self.camera, self.frame = ref_map, camera, ref_map.frame
+                 config: RegistrarConfig | None = None, frame: LocalFrame | None = None) -> None:
+        self.ref_map, self.camera, self.frame = ref_map, camera, frame or ref_map.frame
         self.tracker = Tracker(Registrar(index, config=config))
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
-               near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0) -> Fix:
+               near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0,
+               near_heading_deg: float | None = None) -> Fix:
         start = time.perf_counter()
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         reg = self.tracker(image, gsd)
@@ -293,12 +375,36 @@ class KeypointLocalizer:
         if not reg.ok:
             return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers, seconds=seconds)
         cam = camera_position(reg, self.camera, self.ref_map)
-        e, n = self.ref_map.pixel_to_enu(cam.u, cam.v)
+        e, n = self.frame.to_enu(*self.ref_map.pixel_to_latlon(cam.u, cam.v))
         residual = reg.reprojection_rmse_px * self.ref_map.gsd_m
         k = reg.inliers
         return Fix(True, "", float(e), float(n), cam.height_m, reg.rotation_deg % 360.0, matches=reg.matches,
                    inliers=k, residual_m=residual, model=reg.model, strength=round(k / (k + 30.0), 4),
                    sigma_m=math.hypot(0.5, residual) * math.sqrt(30.0 / k), seconds=seconds)
+
+
+class FallbackLocalizer:
+    """Key-region fixes first; a frame without enough cars (parkland, an empty lot) falls back
+    to keypoints against the reference map. The track stays in the dictionary's frame."""
+
+    needs_detections = True
+
+    def __init__(self, primary: KeyRegionLocalizer, fallback: KeypointLocalizer) -> None:
+        self.primary, self.fallback = primary, fallback
+        self.frame, self.dictionary = primary.frame, primary.dictionary
+
+    def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
+               near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0,
+               near_heading_deg: float | None = None) -> Fix:
+        fix = self.primary.locate(image, detections, row, near_en, near_sigma_m, near_heading_deg)
+        if fix.ok:
+            return fix
+        other = self.fallback.locate(image, detections, row, near_en, near_sigma_m, near_heading_deg)
+        seconds = {**(fix.seconds or {}), **(other.seconds or {})}
+        if not other.ok:
+            return Fix(**{**fix.__dict__, "reason": f"{fix.reason}; keypoints: {other.reason}", "seconds": seconds})
+        return Fix(**{**other.__dict__, "model": f"keypoints-{other.model}", "detections": fix.detections,
+                      "seconds": seconds})
 
 
 @dataclass(frozen=True)
@@ -309,7 +415,7 @@ class FrameResult:
     point: TrackPoint
 
 
-def locate_flight(flight: Flight, localizer: KeyRegionLocalizer | KeypointLocalizer,
+def locate_flight(flight: Flight, localizer: KeyRegionLocalizer | KeypointLocalizer | FallbackLocalizer,
                   detections: Callable[[str, np.ndarray | None], list[Detection]] | None = None,
                   filter_config: FilterConfig | None = None, init_en: tuple[float, float] | None = None,
                   init_sigma_m: float = 50.0, progress: bool = True) -> Iterator[FrameResult]:
@@ -321,7 +427,7 @@ def locate_flight(flight: Flight, localizer: KeyRegionLocalizer | KeypointLocali
     """
     track = TrackFilter(filter_config)
     bar = tqdm(flight.telemetry, desc="kr-locate", unit="frame", disable=not progress)
-    locked, status = 0, "nofix"
+    locked, status, heading = 0, "nofix", None
     for row in bar:
         image = flight.read_frame(row.frame)
         start = time.perf_counter()
@@ -329,18 +435,18 @@ def locate_flight(flight: Flight, localizer: KeyRegionLocalizer | KeypointLocali
         detect_s = time.perf_counter() - start
         near = track.predict(row.time_s) if status in ("lock", "coast") else None
         if near is not None:
-            fix = localizer.locate(image, dets, row, tuple(near[0]), math.sqrt(np.trace(near[1]) / 2))
+            fix = localizer.locate(image, dets, row, tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
         elif init_en is not None and locked == 0:
             fix = localizer.locate(image, dets, row, init_en, init_sigma_m)
         else:
             fix = localizer.locate(image, dets, row)
         start = time.perf_counter()
-        measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg) if fix.ok else None
+        measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
         state = track.step(row.time_s, measurement)
         seconds = {"detect": detect_s, **(fix.seconds or {}), "filter": time.perf_counter() - start}
         point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
                                      (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers)
-        status = point.status
+        status, heading = point.status, point.heading_deg
         locked += status == "lock"
         bar.set_postfix(locked=locked)
         yield FrameResult(Fix(**{**fix.__dict__, "seconds": seconds}), point)

@@ -27,7 +27,7 @@ import numpy as np
 import pyproj
 from tqdm import tqdm
 
-from .camera import Intrinsics, apply_homography
+from .camera import Intrinsics, apply_homography, pose_from_ground_homography
 from .errors import InputError
 from .fileio import atomic_path
 from .geo import ReferenceMap
@@ -411,14 +411,7 @@ def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: Referenc
     jac = np.array([[e[1] - e[0], e[2] - e[0]], [n[1] - n[0], n[2] - n[0]]])
     # map pixel -> metres east/north of the centre's ground point (locally affine)
     to_local = np.vstack([np.column_stack([jac, -jac @ centre]), [0.0, 0.0, 1.0]])
-    # ground -> image is K [r1 r2 t] up to scale, and the camera centre is -R^T t
-    b = np.linalg.inv(intrinsics.K) @ np.linalg.inv(reg.homography) @ np.linalg.inv(to_local)
-    b /= math.sqrt(np.linalg.norm(b[:, 0]) * np.linalg.norm(b[:, 1]))
-    if b[2, 2] < 0:  # the centre's ground point lies in front of the camera
-        b = -b
-    u_, _, vt = np.linalg.svd(np.column_stack([b[:, 0], b[:, 1], np.cross(b[:, 0], b[:, 1])]))
-    rot = u_ @ vt  # camera from ground (e, n, up)
-    cam = -rot.T @ b[:, 2]
+    cam, rot = pose_from_ground_homography(intrinsics, np.linalg.inv(to_local @ reg.homography))
     tilt = math.degrees(math.acos(min(1.0, abs(rot[2, 2]))))  # optical axis vs the vertical
     u, v = ref_map.enu_to_pixel(e[0] + cam[0], n[0] + cam[1])
     return CameraFix(float(u), float(v), float(abs(cam[2])), tilt)

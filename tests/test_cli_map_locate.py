@@ -1,0 +1,224 @@
+"""kr-map and kr-locate through their command lines, on a small simulated mapping flight and a
+second flight over the same parking lot, with the simulator's labels as the detections file.
+
+kr-map reuses the tiny encoder of the session's `mapped` dictionary (`--encoder-from`): fitting
+the default Omni-Modeler takes most of a minute on two cores, and is tested in test_encoders.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import shutil
+import socket
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mav2
+
+from keyregion.cli.dict import main as kr_dict
+from keyregion.cli.locate import main as kr_locate
+from keyregion.cli.map import main as kr_map
+from keyregion.flight import read_truth
+from tests.conftest import DETECTIONS
+
+TRACK_CONTRACT = ["frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "status", "matches", "inliers", "error_m"]
+LOCATE_KEYS = {"frames", "locked_frames", "lock_rate", "fps"}
+ERROR_KEYS = {"mean_error_m", "median_error_m", "rmse_m", "max_error_m"}
+
+
+def run(main, argv) -> tuple[int, str, str]:
+    """Run a command's entry point; (exit code, stdout, stderr). Works in fixtures of any scope."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in argv])
+    return exit_info.value.code, out.getvalue(), err.getvalue()
+
+
+def summary_of(out: str) -> dict:
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def read_rows(path: Path) -> tuple[list[str], list[dict]]:
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames), list(reader)
+
+
+def locate_args(flight: Path, dictionary: Path, output: Path, *extra) -> list:
+    return [flight, "--dictionary", dictionary, "--detections", flight / DETECTIONS, "-o", output, "-q", *extra]
+
+
+# -- kr-map ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def kr_mapped(mapping_flight, mapped, tmp_path_factory):
+    """kr-map --georef telemetry --detections …: (exit code, summary, stderr, dictionary path)."""
+    out = tmp_path_factory.mktemp("kr-map") / "dict.json"
+    code, stdout, err = run(kr_map, [mapping_flight, "-o", out, "--georef", "telemetry",
+                                     "--detections", mapping_flight / DETECTIONS, "--encoder-from", mapped[1],
+                                     "-q", "--json"])
+    assert code == 0, err
+    return summary_of(stdout), err, out
+
+
+def test_kr_map_turns_a_flight_into_an_identity_dictionary(kr_mapped, mapping_flight, mapped):
+    summary, err, out = kr_mapped
+    assert {"identities", "avg_detections", "frames", "registered_frames", "seconds"} <= set(summary)
+    frames = len(list((mapping_flight / "frames").iterdir()))
+    assert summary["frames"] == summary["registered_frames"] == frames
+    assert summary["identities"] == len(mapped[0].dictionary.identities)  # same detections, same encoder
+    assert summary["avg_detections"] > 1.5
+    assert out.is_file() and Path(summary["png"]).stat().st_size > 1000
+    assert "identities" in err
+
+
+def test_kr_maps_dictionary_passes_kr_dict_validate(kr_mapped):
+    code, _, err = run(kr_dict, ["validate", kr_mapped[2]])
+    assert code == 0, err
+
+
+def test_kr_map_never_replaces_an_existing_dictionary_without_overwrite(kr_mapped, mapping_flight, tmp_path):
+    existing = tmp_path / "dict.json"
+    shutil.copy(kr_mapped[2], existing)
+    before = existing.read_bytes()
+    code, out, err = run(kr_map, [mapping_flight, "-o", existing, "--georef", "telemetry",
+                                  "--detections", mapping_flight / DETECTIONS, "-q", "--json"])
+    assert code == 2 and out == ""
+    assert "already exists" in one_line(err) and "--overwrite" in err
+    assert existing.read_bytes() == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{missing}", "-o", "{out}", "--georef", "telemetry"], "not a flight folder"),
+    (["{flight}", "-o", "{out}", "--georef", "keypoints"], "needs a reference map"),
+    (["{flight}", "-o", "{out}", "--georef", "telemetry", "--iou-threshold", "0"], "iou-threshold"),
+    (["{flight}", "-o", "{out}", "--georef", "telemetry", "--detections", "{missing}"], "not found"),
+])
+def test_kr_map_bad_input_exits_2_with_one_line(args, message, mapping_flight, tmp_path):
+    fill = {"flight": mapping_flight, "out": tmp_path / "d.json", "missing": tmp_path / "nope"}
+    code, _, err = run(kr_map, [a.format(**fill) for a in args])
+    assert code == 2 and message in one_line(err), err
+    assert not (tmp_path / "d.json").exists()
+
+
+# -- kr-locate ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def kr_located(kr_mapped, locate_flight_folder, tmp_path_factory):
+    """kr-locate --dictionary … --truth … --json on the second flight: (summary, track CSV path)."""
+    track = tmp_path_factory.mktemp("kr-locate") / "track.csv"
+    code, out, err = run(kr_locate, locate_args(locate_flight_folder, kr_mapped[2], track,
+                                                "--truth", locate_flight_folder / "truth.csv", "--json"))
+    assert code == 0, err
+    return summary_of(out), track
+
+
+def test_kr_locate_localizes_the_second_flight_and_scores_it_against_truth(kr_located, locate_flight_folder):
+    summary = kr_located[0]
+    assert LOCATE_KEYS | ERROR_KEYS <= set(summary)
+    frames = len(read_truth(locate_flight_folder / "truth.csv"))
+    assert summary["frames"] == frames
+    assert 0 < summary["locked_frames"] <= frames
+    assert summary["lock_rate"] == pytest.approx(summary["locked_frames"] / frames)
+    assert summary["fps"] > 0
+    assert summary["median_error_m"] < 5.0
+    assert summary["median_error_m"] <= summary["max_error_m"] and summary["mean_error_m"] <= summary["rmse_m"]
+    for key in ("geojson", "gpx", "png", "errors_png"):
+        assert Path(summary[key]).is_file()
+
+
+def test_kr_locate_track_csv_follows_the_contract(kr_located):
+    summary, track = kr_located
+    columns, rows = read_rows(track)
+    assert columns[:len(TRACK_CONTRACT)] == TRACK_CONTRACT
+    assert len(rows) == summary["frames"]
+    assert [int(r["frame"]) for r in rows] == sorted(int(r["frame"]) for r in rows)
+    assert {r["status"] for r in rows} <= {"lock", "coast", "nofix"}
+    assert sum(r["status"] == "lock" for r in rows) == summary["locked_frames"]
+    for r in rows:
+        positioned = r["lat"] != "" and r["lon"] != ""
+        assert positioned == (r["status"] != "nofix")
+        assert (r["error_m"] != "") == positioned  # every positioned frame has a truth row
+
+
+def _corrupt_csv(path: Path, change) -> None:
+    columns, rows = read_rows(path)
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, columns, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(change(row))
+
+
+def _shifted(row: dict) -> dict:
+    return {**row, "lat": f"{float(row['lat']) + 0.01:.8f}", "lon": f"{float(row['lon']) - 0.01:.8f}"}
+
+
+def _blanked(row: dict) -> dict:
+    return {**row, "lat": "", "lon": ""}
+
+
+@pytest.mark.parametrize("telemetry_change", [_shifted, _blanked], ids=["gps-shifted", "gps-blanked"])
+def test_kr_locate_never_reads_gps_or_truth(telemetry_change, kr_located, kr_mapped, locate_flight_folder,
+                                            tmp_path):
+    flight = tmp_path / "flight"
+    shutil.copytree(locate_flight_folder, flight)
+    _corrupt_csv(flight / "truth.csv", _shifted)       # a kilometre off
+    _corrupt_csv(flight / "telemetry.csv", telemetry_change)
+    track = tmp_path / "track.csv"
+    code, out, err = run(kr_locate, locate_args(flight, kr_mapped[2], track, "--json"))
+    assert code == 0, err
+    assert not ERROR_KEYS & set(summary_of(out))
+    _, clean = read_rows(kr_located[1])
+    _, blind = read_rows(track)
+    same = ["frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "status", "matches", "inliers"]
+    assert [[r[c] for c in same] for r in blind] == [[r[c] for c in same] for r in clean]
+    assert all(r["error_m"] == "" for r in blind)
+
+
+def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, locate_flight_folder, tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.5)
+        port = sock.getsockname()[1]
+        code, _, err = run(kr_locate, locate_args(locate_flight_folder, kr_mapped[2], tmp_path / "track.csv",
+                                                  "--mavlink", f"udpout:127.0.0.1:{port}"))
+        assert code == 0, err
+        datagrams = []
+        for _ in range(2000):  # bounded: the bridge is closed, what it sent is queued here
+            try:
+                datagrams.append(sock.recv(65535))
+            except TimeoutError:
+                break
+    assert datagrams and all(d[0] == 0xFD for d in datagrams)
+    parser = mav2.MAVLink(None)
+    names = {msg.get_type() for d in datagrams for msg in (parser.parse_buffer(d) or [])}
+    assert "HEARTBEAT" in names
+    if kr_located[0]["locked_frames"]:
+        assert "GLOBAL_POSITION_INT" in names
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{flight}", "-o", "{out}"], "needs --dictionary"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{missing}"], "no such file"),
+    (["{missing}", "-o", "{out}", "--dictionary", "{dictionary}"], "not a flight folder"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--prob-threshold", "0"], "prob-threshold"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udp:nowhere"], "MAVLink URL"),
+])
+def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):
+    fill = {"flight": locate_flight_folder, "out": tmp_path / "t.csv", "missing": tmp_path / "nope",
+            "dictionary": kr_mapped[2]}
+    code, _, err = run(kr_locate, [a.format(**fill) for a in args] + ["--detections", locate_flight_folder / DETECTIONS])
+    assert code == 2 and message in one_line(err), err
+    assert not (tmp_path / "t.csv").exists()
