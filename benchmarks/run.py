@@ -178,7 +178,7 @@ def pipeline_section(work: Path) -> list[str]:
     ref_map, dictionary = setup / "world" / "map.tif", work / "fp1.json"
     index = work / "map_index.npz"
     start = time.perf_counter()
-    kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(work / "index_only.json"))
+    kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(work / "first.json"))
     first = time.perf_counter() - start  # includes building the map index
     m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(dictionary),
            "--png", str(IMG / "identities_fp1.png"))
@@ -238,7 +238,112 @@ def pipeline_section(work: Path) -> list[str]:
     return lines
 
 
-SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section}
+def _mapped(work: Path) -> tuple[Path, Path, Path, Path]:
+    """The paper setup, its map index and the Flight Path #1 dictionary (made once per work folder)."""
+    setup, index, dictionary = work / "paper0", work / "map_index.npz", work / "fp1.json"
+    if not setup.exists():
+        kr("kr-sim", "paper", str(setup))
+    if not dictionary.exists():
+        kr("kr-map", str(setup / "fp1_300ft"), "--map", str(setup / "world" / "map.tif"), "--index", str(index),
+           "-o", str(dictionary))
+    return setup, setup / "world" / "map.tif", index, dictionary
+
+
+def _locate(flight: Path, dictionary: Path, ref_map: Path, index: Path, *options: str) -> dict:
+    out = flight.with_name(flight.name + "_" + "_".join(o.strip("-") for o in options) + ".csv")
+    return kr("kr-locate", str(flight), "--dictionary", str(dictionary), "--map", str(ref_map), "--index", str(index),
+              "-o", str(out), "--truth", str(flight / "truth.csv"), "--overwrite", *options)
+
+
+def _row(name: str, t: dict) -> str:
+    nan = float("nan")
+    return (f"| {name} | {t['lock_rate']:.3f} | {t.get('mean_error_m', nan):.2f} m | {t.get('median_error_m', nan):.2f} m | "
+            f"{t.get('max_error_m', nan):.2f} m | {t['fps']:.2f} |")
+
+
+def robustness_section(work: Path) -> list[str]:
+    """Table 2 (probability threshold), Table 3 (blur, key-region vs keypoint), and the hard cases."""
+    from dataclasses import replace
+
+    from keyregion.dictionary import IdentityDictionary
+    from keyregion.registration import MapIndex
+    from keyregion.sim.fly import simulate_flight
+    from keyregion.sim.paper import paper_flights
+    from keyregion.sim.world import load_world
+
+    setup, ref_map, index, dictionary = _mapped(work)
+    world = load_world(setup / "world")
+    base = paper_flights()["fp2_300ft"]
+    header = ["| case | lock rate | mean error | median | max | frames/s |", "|---|---|---|---|---|---|"]
+    lines = ["## Localization: probability threshold (the paper's Table 2)", "",
+             "`kr-locate fp2_XXXft --dictionary fp1.json --prob-threshold P` (k = 5, so the shares a vote can "
+             "take are 0.2, 0.4, …, 1.0).", "", *header]
+    for name in ("fp2_300ft", "fp2_200ft"):
+        for p in ("0.2", "0.4", "0.6", "0.8", "1.0"):
+            lines.append(_row(f"{name[4:7]} ft, P = {p}", _locate(setup / name, dictionary, ref_map, index,
+                                                                    "--prob-threshold", p)))
+    n_identities = len(IdentityDictionary.load(dictionary).identities)
+    n_keypoints = len(MapIndex.load(index))
+    lines += ["", "## Localization: Gaussian blur, key-region vs SIFT keypoints (the paper's Table 3)", "",
+              f"Flight Path #2 at 300 ft re-flown with blur kernel K. Reference size: {n_identities} identities "
+              f"(key-region) vs {n_keypoints} map keypoints (SIFT index of `map.tif`).", "",
+              "| case | lock rate | mean error | median | max | frames/s |", "|---|---|---|---|---|---|"]
+    flights = {}
+    for k in (0, 3, 5, 7):
+        folder = setup / "fp2_300ft" if k == 0 else work / f"fp2_300ft_blur{k}"
+        if k:
+            simulate_flight(world, replace(base, blur=k), folder, progress=False)
+        flights[k] = folder
+        lines.append(_row(f"blur {k}, key-region", _locate(folder, dictionary, ref_map, index)))
+        lines.append(_row(f"blur {k}, SIFT", _locate(folder, dictionary, ref_map, index, "--mode", "sift")))
+    cases = {
+        "JPEG quality 30": replace(base, jpeg_quality=30),
+        "exposure −30 %": replace(base, exposure=0.7),
+        "exposure +30 %": replace(base, exposure=1.3),
+        "20 % of cars moved": replace(base, moved_fraction=0.2),
+        "15° forward camera tilt, not logged": replace(base, camera_tilt_deg=15.0),
+        "another camera and height (1920×1080, 55° HFOV, 250 ft)": replace(base, width=1920, height=1080,
+                                                                          hfov_deg=55.0, altitude_m=250 * 0.3048),
+    }
+    lines += ["", "## Localization: hard cases (300 ft unless said)", "",
+              "Each is Flight Path #2 re-flown with one change, localized against the Flight Path #1 dictionary "
+              "(1280×720, 70° HFOV, 300 ft). The last row is the transfer case: another camera at another height.", "",
+              *header]
+    for name, config in cases.items():
+        folder = work / ("case_" + "".join(c if c.isalnum() else "_" for c in name)[:40])
+        simulate_flight(world, config, folder, progress=False)
+        lines.append(_row(name, _locate(folder, dictionary, ref_map, index)))
+    lines.append(_row("200 ft, with `--fallback sift` (where no cars are in view)",
+                      _locate(setup / "fp2_200ft", dictionary, ref_map, index, "--fallback", "sift")))
+    return lines + [""]
+
+
+def reid_section(work: Path) -> list[str]:
+    """Top-1 re-identification of the Omni-Modeler and its baselines (benchmarks/reid.py)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import reid
+
+    setup = work / "paper0"
+    if not setup.exists():
+        kr("kr-sim", "paper", str(setup))
+    columbus = ROOT.parent / "shared" / "data" / "real" / "uas-columbus"
+    lines = ["## Re-identification: the Omni-Modeler against baselines", "",
+             "`python benchmarks/reid.py --paper SETUP --columbus uas-columbus`. Backbone: seeded random VGG-11 "
+             "(no ImageNet weights can be downloaded here; no pretrained backbone was tried yet). "
+             "Simulator: gallery = the mapping flight (2 views per car), queries = each car's most central view "
+             "in the later flights (another path, heading and height); 300 mapped cars drawn at random (seed 0).", "",
+             reid.format_table(reid.paper_table(setup, max_cars=300)), ""]
+    if columbus.is_dir():
+        lines += ["Real `uas-columbus` tracks (evaluation only): gallery = first frame, queries = last frame, as "
+                  "they are, turned 180° and turned by a random angle.", "",
+                  reid.format_table(reid.columbus_table(columbus)), ""]
+    else:
+        lines += [f"(`{columbus}` not found on this machine: the real-data rows were not regenerated.)", ""]
+    return lines
+
+
+SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
+            "robustness": robustness_section, "reid": reid_section}
 
 
 def _splice(old: str, new_lines: list[str]) -> str:

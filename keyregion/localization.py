@@ -55,8 +55,8 @@ class LocateConfig:
     `prob_threshold` 0.6: three of five neighbours must agree (Table 2 of the benchmark sweeps it).
     `ransac_threshold_m` 1.0: identity centres are good to ~0.2 m and box centres to ~1 px
     (0.1 m at 300 ft), but a car's roof sits 1.5 m above the ground plane it is mapped on.
-    `max_queries` 32: the highest-scoring cars of a frame are enough for a pose, and encoding
-    is the expensive stage. `pnp_min_tilt_deg` 5: see the module docstring. `sigma_floor_m`
+    `max_queries` 16: the highest-scoring cars of a frame are enough for a pose, and encoding
+    is the expensive stage (on the benchmark flights 16 and 32 gave the same fixes, 8 lost 17 %). `pnp_min_tilt_deg` 5: see the module docstring. `sigma_floor_m`
     0.5: the fix error that more matches do not remove (IMU attitude, identity centres);
     measured fixes were 0.4 m off on average at 300 ft. `trusted_inliers` 10: a fix this well
     supported passes the filter's gate (a wrong lock would need ten cars to agree by chance).
@@ -70,7 +70,7 @@ class LocateConfig:
 
     k: int = 5
     prob_threshold: float = 0.6
-    max_queries: int = 32
+    max_queries: int = 16
     min_inliers: int = 3
     ransac_threshold_m: float = 1.0
     ransac_iterations: int = 2000

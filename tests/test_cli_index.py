@@ -1,0 +1,44 @@
+"""kr-index through its command line: a map's keypoint index, built once and reused."""
+
+import json
+
+import pytest
+
+from keyregion.cli.index import main
+from keyregion.geo import ReferenceMap
+from keyregion.registration import MapIndex
+
+
+def run(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return exit_info.value.code, out, err
+
+
+def test_kr_index_writes_an_index_that_loads_for_its_own_map(small_world, tmp_path, capsys):
+    out = tmp_path / "map_index.npz"
+    code, stdout, err = run([small_world / "map.tif", "-o", out, "-q", "--json"], capsys)
+    assert code == 0, err
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    index = MapIndex.load(out, ReferenceMap.open(small_world / "map.tif"))
+    assert summary["keypoints"] == len(index) > 100
+
+
+def test_a_thinner_index_has_fewer_keypoints(small_world, tmp_path, capsys):
+    sizes = []
+    for radius in (0, 12):
+        out = tmp_path / f"r{radius}.npz"
+        code, stdout, err = run([small_world / "map.tif", "-o", out, "--nms-radius-px", radius, "-q", "--json"], capsys)
+        assert code == 0, err
+        sizes.append(json.loads(stdout.strip().splitlines()[-1])["keypoints"])
+    assert sizes[1] < sizes[0]
+
+
+def test_kr_index_refuses_to_overwrite_and_bad_maps_in_one_line(small_world, tmp_path, capsys):
+    out = tmp_path / "i.npz"
+    out.write_bytes(b"old")
+    code, _, err = run([small_world / "map.tif", "-o", out, "-q"], capsys)
+    assert code == 2 and "--overwrite" in err and out.read_bytes() == b"old"
+    code, _, err = run([tmp_path / "missing.tif", "-o", tmp_path / "j.npz", "-q"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "not found" in err
