@@ -342,8 +342,52 @@ def reid_section(work: Path) -> list[str]:
     return lines
 
 
+def mavlink_section(work: Path) -> list[str]:
+    """GPS_INPUT as an autopilot receives it: a real 200 ft track streamed to a UDP socket, decoded."""
+    import socket
+
+    from keyregion.mavlink import MavlinkBridge, MavlinkConfig, decode_gps_input, mavutil
+    from keyregion.tracks import read_track_csv
+
+    setup, ref_map, index, dictionary = _mapped(work)
+    track = work / "fp2_200ft_mavlink.csv"
+    kr("kr-locate", str(setup / "fp2_200ft"), "--dictionary", str(dictionary), "-o", str(track))
+    points = read_track_csv(track)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.5)
+        with MavlinkBridge(f"udpout:127.0.0.1:{sock.getsockname()[1]}", MavlinkConfig(profile="autopilot")) as bridge:
+            for point in points:
+                bridge.send(point)
+        parser, decoded = mavutil.mavlink.MAVLink(None), []
+        try:
+            while True:
+                packet = sock.recv(65535)
+                assert packet[0] == 0xFD, "not MAVLink 2"
+                decoded += [m for m in parser.parse_buffer(packet) or [] if m.get_type() == "GPS_INPUT"]
+        except TimeoutError:
+            pass
+    by_time = {round(m.time_usec / 1e6, 3): decode_gps_input(m) for m in decoded}
+    shown = [next(p for p in points if p.status == status) for status in ("lock", "coast") if
+             any(p.status == status for p in points)]
+    keys = ["fix_type", "lat", "lon", "alt_msl_m", "hdop", "horiz_accuracy_m", "vn_mps", "ve_mps", "satellites", "yaw_deg"]
+    lines = ["## MAVLink 2: GPS_INPUT as an autopilot receives it", "",
+             "The track of `kr-locate fp2_200ft --dictionary fp1.json` sent through `keyregion.mavlink.MavlinkBridge` "
+             "(what `--mavlink udpout:… --mavlink-profile autopilot` does per frame) to a UDP socket and decoded with "
+             f"pymavlink ({len(decoded)} GPS_INPUT packets, all MAVLink 2): the first locked and the first coasting "
+             "frame. Fix type 3 = 3D (a visual lock), 2 = 2D (coasting on the filter), 1 = none; `alt_msl_m` is the "
+             "height above the ground (no ground elevation given); accuracy is the filter's 1-sigma.", "",
+             "| frame | status | sigma_m | " + " | ".join(keys) + " |", "|---" * (len(keys) + 3) + "|"]
+    for p in shown:
+        d = by_time.get(round(p.time_s, 3), {})
+        cells = [f"{d[k]:.7f}" if k in ("lat", "lon") and d.get(k) is not None else
+                 (f"{d[k]:.2f}" if isinstance(d.get(k), float) else str(d.get(k))) for k in keys]
+        lines.append(f"| {p.frame} | {p.status} | {p.sigma_m:.2f} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
-            "robustness": robustness_section, "reid": reid_section}
+            "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section}
 
 
 def _splice(old: str, new_lines: list[str]) -> str:
@@ -355,7 +399,7 @@ def _splice(old: str, new_lines: list[str]) -> str:
                 out.append("")
             out[-1] += line + "\n"
         return out
-    new_blocks = {b.splitlines()[0]: b for b in blocks("\n".join(new_lines)) if b.startswith("## ")}
+    new_blocks = {b.splitlines()[0]: b for b in blocks("\n".join(new_lines) + "\n") if b.startswith("## ")}
     kept = [new_blocks.pop(b.splitlines()[0], b) for b in blocks(old)]
     return "".join(kept + list(new_blocks.values()))
 

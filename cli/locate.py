@@ -123,7 +123,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, o
     points = [r.point for r in results]
     if truth is not None:
         points = with_errors(points, truth)
-        if all(p.error_m is None for p in points):
+        if not {row.frame for row in truth} & {p.frame for p in points}:  # a track without any position is a result
             raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
     paths = {"track": write_track_csv(output, points), "geojson": write_geojson(output.with_suffix(".geojson"), points),
              "gpx": write_gpx(output.with_suffix(".gpx"), points)}
@@ -136,7 +136,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, o
                "stage_seconds": stage_seconds([r.fix for r in results]), **{k: str(v) for k, v in paths.items()}}
     lines = [f"{summary['locked_frames']}/{summary['frames']} frames locked ({summary['lock_rate']:.0%}) "
              f"at {summary['fps']} frames/s → {output}"]
-    if truth is not None:
+    if "mean_error_m" in summary:
         lines.append(f"error against truth: mean {summary['mean_error_m']:.2f} m, median "
                      f"{summary['median_error_m']:.2f} m, max {summary['max_error_m']:.2f} m")
     report(summary, as_json, lines)

@@ -15,6 +15,7 @@ from keyregion.camera import (
     image_to_ground,
     image_to_ground_homography,
     optical_axis_ground_point,
+    pose_from_ground_homography,
     rotation_enu_from_camera,
 )
 
@@ -199,3 +200,32 @@ def test_intrinsics_missing_key_is_named():
 def test_pose_below_ground_raises():
     with pytest.raises(ValueError, match="height_m"):
         Pose(0, 0, 0.0, 0.0)
+
+
+# -- planar pose from a ground -> image homography ------------------------------------------
+
+
+DECOMPOSED_POSES = [
+    Pose(0.0, 0.0, H, 0.0),                                                     # nadir, north up
+    Pose(-35.0, 12.5, 80.0, 135.0, roll_deg=6.0, pitch_deg=-4.0),                # rolled and pitched
+    Pose(40.0, -25.0, 120.0, 270.0, roll_deg=-2.0, pitch_deg=3.0, tilt_deg=15.0),  # an unlogged mount tilt
+]
+
+
+@pytest.mark.parametrize("pose", DECOMPOSED_POSES, ids=["nadir", "rolled-pitched-135", "tilted-270"])
+def test_a_ground_homography_decomposes_into_the_camera_centre_and_rotation(pose):
+    seen = optical_axis_ground_point(INTR, pose)  # a ground point the camera sees
+    centre, rot = pose_from_ground_homography(INTR, ground_to_image_homography(INTR, pose), seen)
+    np.testing.assert_allclose(centre, [pose.e, pose.n, pose.height_m], atol=1e-6)
+    np.testing.assert_allclose(rot, rotation_enu_from_camera(pose).T, atol=1e-9)  # camera from ENU
+
+
+@pytest.mark.parametrize("pose", DECOMPOSED_POSES, ids=["nadir", "rolled-pitched-135", "tilted-270"])
+def test_the_decomposition_ignores_the_homographys_sign_and_scale(pose):
+    hom = ground_to_image_homography(INTR, pose)
+    seen = optical_axis_ground_point(INTR, pose)
+    centre, rot = pose_from_ground_homography(INTR, hom, seen)
+    flipped_centre, flipped_rot = pose_from_ground_homography(INTR, -3.7 * hom, seen)
+    np.testing.assert_allclose(flipped_centre, centre, atol=1e-6)
+    np.testing.assert_allclose(flipped_rot, rot, atol=1e-9)
+    np.testing.assert_allclose(flipped_centre, [pose.e, pose.n, pose.height_m], atol=1e-6)

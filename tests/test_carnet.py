@@ -1,4 +1,4 @@
-"""CarNet: shapes through `predict`, heatmap decoding, weight loading errors, and the shipped weights."""
+"""CarNet: shapes through `predict`, heatmap decoding, weight loading errors, the shipped weights, and its ONNX Runtime path."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from keyregion.detection.carnet import STRIDE, CarNet, decode, load_carnet, predict
+from keyregion.detection.builtin import CarNetDetectionModel, OnnxCarNet, export_onnx, load_onnx_carnet
+from keyregion.detection.carnet import STRIDE, WEIGHTS_PATH, CarNet, decode, load_carnet, predict
 from keyregion.evaluation import box_iou
 from keyregion.errors import InputError
 from keyregion.sim.fly import car_corners
@@ -99,3 +100,35 @@ def test_shipped_weights_find_the_cars_of_a_tiny_rendered_lot():
     precision = float((iou.max(axis=0, initial=0.0) >= 0.5).mean()) if len(dets) else 0.0
     assert recall >= 0.8, (recall, dets)
     assert precision >= 0.8, (precision, dets)
+
+
+def _render_tiny_lot() -> np.ndarray:
+    scene, cars = _tiny_lot()
+    return render_day(scene, cars, Light(200.0, 50.0, 1.0, (1.02, 1.0, 0.97), 0.55, 0.05), GSD, seed=1234)
+
+
+def test_the_shipped_onnx_export_gives_the_torch_boxes():
+    pytest.importorskip("onnxruntime")
+    onnx_model = load_onnx_carnet()
+    assert isinstance(onnx_model, OnnxCarNet), "carnet.onnx is missing or stale: python -m keyregion.detection.builtin"
+    image = _render_tiny_lot()
+    expected, got = predict(load_carnet(), image, score_threshold=0.3), predict(onnx_model, image, score_threshold=0.3)
+    assert len(expected) >= 6
+    np.testing.assert_allclose(got, expected, atol=1e-3)
+    assert isinstance(CarNetDetectionModel(confidence_threshold=0.3).model, OnnxCarNet)
+
+
+def test_an_export_serves_only_the_weights_it_was_made_from(tmp_path, untrained):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    weights = tmp_path / "mine.pt"
+    weights.write_bytes(WEIGHTS_PATH.read_bytes())
+    assert export_onnx(weights) == tmp_path / "mine.onnx"
+    image = _render_tiny_lot()
+    expected = predict(load_carnet(weights), image, score_threshold=0.3)
+    np.testing.assert_allclose(predict(load_onnx_carnet(weights), image, score_threshold=0.3), expected, atol=1e-3)
+
+    torch.save(untrained.state_dict(), weights)      # retrained weights, old export: back to torch
+    with pytest.warns(UserWarning, match="not exported from"):
+        model = CarNetDetectionModel(model_path=str(weights), confidence_threshold=0.3).model
+    assert isinstance(model, CarNet)

@@ -215,10 +215,39 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     (["{missing}", "-o", "{out}", "--dictionary", "{dictionary}"], "not a flight folder"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--prob-threshold", "0"], "prob-threshold"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udp:nowhere"], "MAVLink URL"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--fallback", "sift"], "pass --map"),
 ])
 def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):
     fill = {"flight": locate_flight_folder, "out": tmp_path / "t.csv", "missing": tmp_path / "nope",
             "dictionary": kr_mapped[2]}
     code, _, err = run(kr_locate, [a.format(**fill) for a in args] + ["--detections", locate_flight_folder / DETECTIONS])
     assert code == 2 and message in one_line(err), err
+    assert not (tmp_path / "t.csv").exists()
+
+
+def test_kr_locate_falls_back_to_keypoints_where_no_cars_are_in_view(kr_mapped, locate_flight_folder, pipeline_world,
+                                                                    tmp_path):
+    # a detections file that lists every frame without a car: every key-region fix fails
+    no_cars = tmp_path / "no-cars.json"
+    no_cars.write_text(json.dumps({name: [] for name in json.loads((locate_flight_folder / DETECTIONS).read_text())}))
+    argv = [locate_flight_folder, "--dictionary", kr_mapped[2], "--detections", no_cars, "-q", "--json",
+            "--truth", locate_flight_folder / "truth.csv"]
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "cars-only.csv"])
+    assert code == 0, err  # a track that never locks is still a result, scored against nothing
+    assert summary_of(out)["locked_frames"] == 0 and not ERROR_KEYS & set(summary_of(out))
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "fallback.csv", "--fallback", "sift",
+                                     "--map", pipeline_world / "map.tif"])
+    assert code == 0, err
+    summary = summary_of(out)
+    assert LOCATE_KEYS <= set(summary) and summary["lock_rate"] > 0.25  # 10 of 18 frames when written
+    assert summary["median_error_m"] < 5.0  # keypoint fixes, in the dictionary's frame
+    assert "register" in summary["stage_seconds"]
+
+
+def test_kr_locate_refuses_the_truth_of_another_flight(kr_mapped, locate_flight_folder, tmp_path):
+    truth = tmp_path / "truth.csv"
+    shutil.copy(locate_flight_folder / "truth.csv", truth)
+    _corrupt_csv(truth, lambda row: {**row, "frame": str(int(row["frame"]) + 1000)})
+    code, _, err = run(kr_locate, locate_args(locate_flight_folder, kr_mapped[2], tmp_path / "t.csv", "--truth", truth))
+    assert code == 2 and "no frame of it matches" in one_line(err), err
     assert not (tmp_path / "t.csv").exists()

@@ -175,3 +175,51 @@ def test_state_becomes_a_track_point_in_wgs84():
     assert point.heading_deg == 90.0 and point.sigma_m == pytest.approx(2.0)
     empty = TrackFilter().step(1.0, None).to_track_point(0, local)
     assert empty.status == "nofix" and empty.lat is None
+
+
+def _locked(seconds: int = 15, config: FilterConfig | None = None) -> TrackFilter:
+    f = TrackFilter(config)
+    for t in range(seconds):
+        f.step(float(t), Measurement(*truth(t), 1.5, heading_deg=30.0))
+    return f
+
+
+def test_a_trusted_fix_outside_the_gate_restarts_the_track_on_it():
+    f = _locked()
+    far = truth(15) + [100.0, -60.0]
+    assert not f.accepts(15.0, Measurement(*far, 1.5, trusted=True))  # the gate alone would refuse it
+    state = f.step(15.0, Measurement(*far, 1.5, heading_deg=200.0, trusted=True))
+    assert state.accepted and state.status == "lock"
+    assert (state.e, state.n) == tuple(far)
+    assert (state.ve, state.vn) == (0.0, 0.0) and state.sigma_m == pytest.approx(1.5)  # a new track
+    assert state.heading_deg == 200.0
+    after = f.step(16.0, Measurement(*(far + [1.0, 0.5]), 1.5))  # and it follows the new track
+    assert after.accepted and after.status == "lock"
+
+
+def test_an_untrusted_fix_outside_the_gate_is_rejected_and_the_track_coasts():
+    f = _locked()
+    far = truth(15) + [100.0, -60.0]
+    state = f.step(15.0, Measurement(*far, 1.5, heading_deg=200.0))
+    assert not state.accepted and state.status == "coast"
+    assert np.allclose([state.e, state.n], truth(15), atol=1.0)
+    assert state.heading_deg == 30.0
+
+
+def test_after_nofix_the_next_fix_starts_a_new_track_however_far_it_is():
+    f = _locked(10, FilterConfig(coast_s=3.0))
+    for t in (10.0, 11.0, 12.0):
+        assert f.step(t, None).status == "coast"
+    assert f.step(12.5, None).status == "nofix"  # 3.5 s since the last lock (t = 9)
+    far = truth(14.0) + [500.0, 300.0]
+    state = f.step(14.0, Measurement(*far, 2.0))
+    assert state.accepted and state.status == "lock" and state.innovation_m is None
+    assert (state.e, state.n) == tuple(far) and (state.ve, state.vn) == (0.0, 0.0)
+
+
+def test_a_far_fix_while_still_coasting_is_gated_out():
+    f = _locked(10, FilterConfig(coast_s=3.0))
+    assert f.step(10.0, None).status == "coast"
+    state = f.step(11.5, Measurement(*(truth(11.5) + [500.0, 300.0]), 2.0))  # 2.5 s since the last lock (t = 9)
+    assert not state.accepted and state.status == "coast"
+    assert state.innovation_m == pytest.approx(math.hypot(500.0, 300.0), abs=2.0)

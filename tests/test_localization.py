@@ -4,6 +4,8 @@ matches made through the camera model with a known pose (so every answer is know
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,9 +15,12 @@ from keyregion.detection.sliced import Detection
 from keyregion.dictionary import DetectionRecord, Identity, IdentityDictionary, rectangle_latlon
 from keyregion.encoders import OmniModeler
 from keyregion.errors import InputError
-from keyregion.flight import TelemetryRow
-from keyregion.geo import LocalFrame
-from keyregion.localization import KeyRegionLocalizer, LocateConfig, Match, rectified_offsets
+from keyregion.flight import Flight, TelemetryRow, read_truth
+from keyregion.geo import LocalFrame, ReferenceMap
+from keyregion.localization import (FallbackLocalizer, Fix, KeypointLocalizer, KeyRegionLocalizer, LocateConfig,
+                                    Match, rectified_offsets)
+from keyregion.matchers import MATCHERS
+from keyregion.registration import MapIndex
 from tests.test_dictionary import ORIGIN, source
 
 CAMERA = Intrinsics.from_fov(640, 480, 70.0)
@@ -75,10 +80,11 @@ VIEWS = {0: (0.0, 2.0, 4.0), 1: (10.0, 12.0, 14.0), 2: (40.0, 42.0, 44.0), 3: (9
 FRAME = LocalFrame(*ORIGIN)
 
 
-def make_dictionary(encoder: dict, views=VIEWS) -> IdentityDictionary:
+def make_dictionary(encoder: dict, views=VIEWS, centres_en: dict | None = None) -> IdentityDictionary:
+    """Identity k at (6k, 0) m unless `centres_en` places it."""
     identities = []
     for k, angles in views.items():
-        centre = FRAME.to_latlon(6.0 * k, 0.0)
+        centre = FRAME.to_latlon(*(centres_en[k] if centres_en else (6.0 * k, 0.0)))
         dets = [DetectionRecord(f, (10.0, 10.0, 40.0, 25.0), 0.9, direction(a)) for f, a in enumerate(angles)]
         dets.append(DetectionRecord(len(angles), (10.0, 10.0, 40.0, 25.0), 0.9))  # a view not encoded
         identities.append(Identity(k, centre, rectangle_latlon(FRAME, centre, 4.5, 1.8, 0.0), 4.5, 1.8, 0.0, dets))
@@ -255,3 +261,229 @@ def test_a_level_camera_keeps_the_similarity_fix(encoder_state):
     fix = localizer(encoder_state)._pose(synthetic_matches(TRUE_POSE, 12, seed=4), logged(TRUE_POSE), 12)
     assert fix.ok and fix.inliers == 12
     assert math.hypot(fix.e - 12.0, fix.n + 8.0) < 0.05
+
+
+def test_the_pnp_pose_needs_half_the_residual_of_the_similarity_when_both_explain_every_car(encoder_state, monkeypatch):
+    loc = localizer(encoder_state)
+    matches = synthetic_matches(TRUE_POSE, 12)
+    level = Fix(True, "", 1.0, 2.0, 60.0, 40.0, inliers=12, residual_m=0.4, model="similarity")
+
+    def chosen(**tilted) -> str:
+        pnp = Fix(True, "", 3.0, 4.0, 60.0, 40.0, model="pnp", **{"inliers": 12, **tilted})
+        monkeypatch.setattr(loc, "_similarity", lambda uv, ground, row: level)
+        monkeypatch.setattr(loc, "_tilted", lambda uv, ground, row: pnp)
+        return loc._pose(matches, logged(TRUE_POSE), 12).model
+
+    assert chosen(residual_m=0.2) == "pnp"
+    assert chosen(residual_m=0.25) == "similarity"  # better, but not clearly better
+    assert chosen(residual_m=0.2, inliers=11) == "similarity"  # explains fewer cars
+    assert chosen(residual_m=0.4, inliers=16) == "pnp"  # clearly more cars: 1.25 * 12 + 1
+    assert chosen(residual_m=0.4, inliers=15) == "similarity"
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_level_camera_with_noisy_ground_points_keeps_the_similarity_even_when_pnp_is_offered(encoder_state, seed):
+    nadir = Pose(12.0, -8.0, 60.0, 40.0)
+    rng = np.random.default_rng(100 + seed)
+    matches = [replace(m, ground_en=tuple(np.add(m.ground_en, rng.normal(0.0, 0.3, 2))))
+               for m in synthetic_matches(nadir, 12, seed=seed)]
+    for config in (LocateConfig(), LocateConfig(pnp_min_tilt_deg=0.0)):  # the second always offers a PnP pose
+        fix = localizer(encoder_state, config)._pose(matches, logged(nadir), 12)
+        assert fix.ok and fix.model == "similarity"
+        assert math.hypot(fix.e - 12.0, fix.n + 8.0) < 0.5
+
+
+# -- guided matching from the filter's prediction ----------------------------------------------
+
+
+GUIDE_TRUTH = Pose(9.0, 2.0, 60.0, 40.0, 2.0, -1.5)
+
+
+def seen(pose: Pose, *ground_en: tuple[float, float]) -> np.ndarray:
+    """Where the camera at `pose` sees these ground points."""
+    return ground_to_image(CAMERA, pose, np.array(ground_en, float))
+
+
+def guide(loc: KeyRegionLocalizer, angles, ground_en, sigma_m: float = 0.3, exact: bool = False, **row_changes):
+    """Guided matches of cars at `ground_en` with descriptors at `angles`, from a prediction a
+    little off the truth (half a metre, 2°, a barometer half a metre high) unless `exact`."""
+    near, heading = ((9.0, 2.0), 40.0) if exact else ((9.4, 1.7), 42.0)
+    row = logged(GUIDE_TRUTH, **{"alt_m": 60.0 if exact else 60.5, **row_changes})
+    return loc.guided(queries(*angles), seen(GUIDE_TRUTH, *ground_en), row, near, sigma_m, heading)
+
+
+def test_guided_matching_gives_each_car_the_identity_at_its_predicted_ground_point(encoder_state):
+    loc = localizer(encoder_state)
+    # looks do not matter when one identity is within reach: 150° is like no identity's views
+    cars = [(0.3, 0.2), (6.0, -0.4), (12.2, 0.0), (17.8, 0.3)]
+    assert guide(loc, [150.0] * 4, cars) == [(q, q, pytest.approx(1.0)) for q in range(4)]
+
+
+def test_guided_matching_takes_the_most_similar_of_the_identities_within_reach(encoder_state):
+    loc = localizer(encoder_state)
+    # a 2 m sigma reaches 2 + 6 = 8 m: identities 0, 1 and 2 around (6, 0), each with probability 1/3
+    assert guide(loc, [41.0], [(6.0, 0.0)], sigma_m=2.0) == [(0, 2, pytest.approx(1 / 3))]
+    assert guide(loc, [11.0], [(6.0, 0.0)], sigma_m=2.0) == [(0, 1, pytest.approx(1 / 3))]
+    assert guide(loc, [41.0], [(6.0, 0.0)], sigma_m=0.3) == [(0, 1, pytest.approx(1.0))]  # only 1 is in reach
+
+
+def test_guided_matching_gives_an_identity_to_one_car_the_most_similar(encoder_state):
+    loc = localizer(encoder_state)
+    twins = [(6.0, 0.0), (6.5, 0.8)]  # both within reach of identity 1 alone
+    assert guide(loc, [30.0, 12.0], twins) == [(1, 1, pytest.approx(1.0))]  # 12° is one of its views
+    assert guide(loc, [12.0, 30.0], twins) == [(0, 1, pytest.approx(1.0))]
+
+
+@pytest.mark.parametrize("alt_m", [None, 0.0])
+def test_guided_matching_needs_the_barometer(encoder_state, alt_m):
+    assert guide(localizer(encoder_state), [150.0], [(6.0, 0.0)], alt_m=alt_m) == []
+
+
+def test_guided_matching_reaches_the_guide_margin_plus_three_sigma(encoder_state):
+    loc = localizer(encoder_state)
+    car = [(0.0, 4.0)]  # 4 m from identity 0, 7.2 m from identity 1
+    assert guide(loc, [150.0], car, sigma_m=0.3, exact=True) == []  # 2 + 0.9 m
+    assert guide(loc, [150.0], car, sigma_m=0.6, exact=True) == []  # 2 + 1.8 m
+    assert guide(loc, [150.0], car, sigma_m=0.7, exact=True) == [(0, 0, pytest.approx(1.0))]  # 2 + 2.1 m
+    wide = localizer(encoder_state, LocateConfig(guide_margin_m=4.5))
+    assert guide(wide, [150.0], car, sigma_m=0.0, exact=True) == [(0, 0, pytest.approx(1.0))]
+
+
+# -- locate: k-NN first, then guided matches for what it left --------------------------------
+
+
+# a lot of ten cars: three that look like no other, seven near-identical ones the k-NN vote
+# cannot tell apart (two views each, all at 150°: at most 2 of 5 neighbours agree)
+LOT_VIEWS = {0: (0.0, 2.0, 4.0), 1: (40.0, 42.0, 44.0), 2: (80.0, 82.0, 84.0),
+             **{k: (150.0, 150.0) for k in range(3, 10)}}
+LOT_CENTRES = {k: (8.0 * (k % 5) - 16.0, 7.0 if k < 5 else -7.0) for k in range(10)}
+LOT_TRUTH = Pose(1.5, -0.5, 60.0, 20.0, 1.0, -1.0)
+
+
+def lot_localizer(encoder_state, descriptors: np.ndarray, **config) -> KeyRegionLocalizer:
+    """A localizer whose encoder describes the frame's cars as `descriptors` (in detection order)."""
+    loc = KeyRegionLocalizer(make_dictionary(encoder_state, LOT_VIEWS, LOT_CENTRES), CAMERA, LocateConfig(**config))
+    loc.encoder = SimpleNamespace(prepare=lambda image, bbox, gsd: bbox, transform=lambda crops: descriptors)
+    return loc
+
+
+def locate_lot(loc: KeyRegionLocalizer, monkeypatch, guided: bool = True) -> tuple[Fix, list[Match]]:
+    """One car seen at each identity of the lot; the fix and the matches the pose was fitted to."""
+    uv = seen(LOT_TRUTH, *LOT_CENTRES.values())
+    dets = [Detection((u - 12.0, v - 6.0, u + 12.0, v + 6.0), 0.9) for u, v in uv]
+    fitted: list[list[Match]] = []
+    pose = loc._pose
+    monkeypatch.setattr(loc, "_pose", lambda matches, row, n: fitted.append(matches) or pose(matches, row, n))
+    near = {"near_en": (1.9, -0.2), "near_sigma_m": 0.3, "near_heading_deg": 22.0} if guided else {}
+    fix = loc.locate(np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8), dets, logged(LOT_TRUTH), **near)
+    return fix, fitted[0]
+
+
+def test_guided_matches_fill_in_what_the_k_nn_vote_could_not_tell_apart(encoder_state, monkeypatch):
+    loc = lot_localizer(encoder_state, queries(1.0, 41.0, 81.0, *[150.0] * 7))
+    fix, matches = locate_lot(loc, monkeypatch)
+    assert [(m.detection, m.identity) for m in matches if not m.guided] == [(0, 0), (1, 1), (2, 2)]
+    assert [(m.detection, m.identity) for m in matches if m.guided] == [(q, q) for q in range(3, 10)]
+    assert fix.ok and (fix.matches, fix.inliers) == (10, 10)
+    assert math.hypot(fix.e - 1.5, fix.n + 0.5) < 0.05
+    alone, _ = locate_lot(loc, monkeypatch, guided=False)  # without a prediction: k-NN's three only
+    assert alone.ok and alone.matches == 3
+
+
+def test_guided_matches_never_reuse_a_car_or_an_identity_that_k_nn_took(encoder_state, monkeypatch):
+    # car 9 looks even more like identity 1 than car 1 does: k-NN gives identity 1 to car 9 (a wrong
+    # match), so geometry may neither give car 1 identity 1 again nor car 9 its own identity 9
+    loc = lot_localizer(encoder_state, queries(1.0, 41.0, 81.0, *[150.0] * 6, 41.5))
+    fix, matches = locate_lot(loc, monkeypatch)
+    pairs = [(m.detection, m.identity) for m in matches]
+    assert [p for p, m in zip(pairs, matches) if not m.guided] == [(0, 0), (2, 2), (9, 1)]
+    assert [p for p, m in zip(pairs, matches) if m.guided] == [(q, q) for q in range(3, 9)]
+    assert len({q for q, _ in pairs}) == len({i for _, i in pairs}) == len(pairs) == 9
+    assert fix.ok and fix.inliers == 8  # RANSAC drops the wrong one
+    assert math.hypot(fix.e - 1.5, fix.n + 0.5) < 0.05
+
+
+def test_a_fix_is_trusted_only_when_enough_of_its_matches_came_from_appearance(encoder_state, monkeypatch):
+    descriptors = queries(1.0, 41.0, 81.0, *[150.0] * 7)
+    fix, _ = locate_lot(lot_localizer(encoder_state, descriptors), monkeypatch)
+    assert fix.inliers == 10 and not fix.trusted  # ten inliers, but seven are the prediction's own
+    fix, _ = locate_lot(lot_localizer(encoder_state, descriptors, trusted_inliers=4), monkeypatch)
+    assert not fix.trusted
+    fix, _ = locate_lot(lot_localizer(encoder_state, descriptors, trusted_inliers=3), monkeypatch)
+    assert fix.trusted
+    fix, _ = locate_lot(lot_localizer(encoder_state, descriptors, trusted_inliers=3), monkeypatch, guided=False)
+    assert fix.inliers == 3 and fix.trusted
+
+
+# -- key-region fixes first, keypoints where they fail -----------------------------------------
+
+
+class StubLocalizer:
+    """Answers every frame with one `Fix` and remembers what it was asked."""
+
+    frame, dictionary = FRAME, None
+
+    def __init__(self, fix: Fix) -> None:
+        self.fix, self.calls = fix, []
+
+    def locate(self, image, detections, row, near_en=None, near_sigma_m=0.0, near_heading_deg=None) -> Fix:
+        self.calls.append((near_en, near_sigma_m, near_heading_deg))
+        return self.fix
+
+
+NO_CARS = Fix(False, "2 cars in view", detections=2, seconds={"encode": 0.1})
+KEYPOINT_FIX = Fix(True, "", 3.0, 4.0, 61.0, 90.0, matches=40, inliers=30, residual_m=0.3, model="homography",
+                   strength=0.5, sigma_m=0.7, seconds={"register": 0.2})
+
+
+def fall_back(primary: Fix, fallback: Fix) -> tuple[Fix, StubLocalizer, StubLocalizer]:
+    first, second = StubLocalizer(primary), StubLocalizer(fallback)
+    fix = FallbackLocalizer(first, second).locate(np.zeros((4, 4, 3), np.uint8), [], TelemetryRow(0, 0.0),
+                                                  (5.0, 6.0), 1.5, 80.0)
+    return fix, first, second
+
+
+def test_a_key_region_fix_is_used_as_it_is_without_asking_for_keypoints():
+    ok = Fix(True, "", 1.0, 2.0, 60.0, 10.0, detections=12, inliers=8, model="similarity")
+    fix, _, keypoints = fall_back(ok, KEYPOINT_FIX)
+    assert fix == ok and keypoints.calls == []
+
+
+def test_where_the_key_region_fix_fails_the_keypoint_fix_is_used_and_says_so():
+    fix, cars, keypoints = fall_back(NO_CARS, KEYPOINT_FIX)
+    assert fix.ok and (fix.e, fix.n, fix.height_m, fix.heading_deg) == (3.0, 4.0, 61.0, 90.0)
+    assert fix.model == "keypoints-homography"
+    assert (fix.matches, fix.inliers, fix.sigma_m) == (40, 30, 0.7)
+    assert fix.detections == 2  # the frame's cars, which keypoints do not count
+    assert fix.seconds == {"encode": 0.1, "register": 0.2}
+    assert cars.calls == keypoints.calls == [((5.0, 6.0), 1.5, 80.0)]  # the same prediction for both
+
+
+def test_when_both_fixes_fail_the_reason_names_both():
+    fix, _, _ = fall_back(NO_CARS, Fix(False, "6 matches < 8", seconds={"register": 0.2}))
+    assert not fix.ok and fix.reason == "2 cars in view; keypoints: 6 matches < 8"
+    assert fix.detections == 2 and fix.seconds == {"encode": 0.1, "register": 0.2}
+
+
+def test_keypoint_fixes_come_in_the_frame_they_are_asked_for(pipeline_world, locate_flight_folder):
+    flight = Flight.open(locate_flight_folder)
+    ref_map = ReferenceMap.open(pipeline_world / "map.tif")
+    index = MapIndex.open_or_build(ref_map, None, MATCHERS["sift"].from_options())
+    other = LocalFrame(ref_map.frame.lat0 + 0.001, ref_map.frame.lon0 - 0.002)  # 111 m north, 171 m west
+    in_map = KeypointLocalizer(ref_map, index, flight.camera)
+    in_other = KeypointLocalizer(ref_map, index, flight.camera, frame=other)
+    assert in_map.frame == ref_map.frame and in_other.frame == other
+    fixed = 0
+    for row, truth in list(zip(flight.telemetry, read_truth(locate_flight_folder / "truth.csv")))[:4]:
+        image = flight.read_frame(row.frame)
+        a, b = in_map.locate(image, [], row), in_other.locate(image, [], row)
+        assert a.ok == b.ok
+        if not a.ok:
+            continue
+        fixed += 1
+        converted = other.to_enu(*ref_map.frame.to_latlon(a.e, a.n))
+        assert (b.e, b.n) == (pytest.approx(converted[0], abs=1e-6), pytest.approx(converted[1], abs=1e-6))
+        assert (b.height_m, b.heading_deg, b.inliers) == (a.height_m, a.heading_deg, a.inliers)
+        true_en = other.to_enu(truth.lat, truth.lon)
+        assert math.hypot(b.e - true_en[0], b.n - true_en[1]) < 5.0
+    assert fixed >= 2
