@@ -296,6 +296,12 @@ def robustness_section(work: Path) -> list[str]:
         flights[k] = folder
         lines.append(_row(f"blur {k}, key-region", _locate(folder, dictionary, ref_map, index)))
         lines.append(_row(f"blur {k}, SIFT", _locate(folder, dictionary, ref_map, index, "--mode", "sift")))
+        lines.append(_row(f"blur {k}, XFeat (learned, offline weights)",
+                          _locate(folder, dictionary, ref_map, work / "map_index_xfeat.npz", "--mode", "xfeat")))
+    thin = work / "map_index_thin.npz"
+    t = kr("kr-index", str(ref_map), "-o", str(thin), "--nms-radius-px", "25")
+    lines.append(_row(f"blur 0, SIFT, thinned index ({t['keypoints']} keypoints, NMS 25 px)",
+                      _locate(flights[0], dictionary, ref_map, thin, "--mode", "sift")))
     cases = {
         "JPEG quality 30": replace(base, jpeg_quality=30),
         "exposure −30 %": replace(base, exposure=0.7),

@@ -5,8 +5,9 @@ from __future__ import annotations
 from ..errors import InputError
 from .base import Features, Matcher, Preprocess, radius_nms
 from .sift import SiftConfig, SiftMatcher
+from .xfeat import XFeatConfig, XFeatMatcher
 
-MATCHERS: dict[str, type[Matcher]] = {"sift": SiftMatcher}
+MATCHERS: dict[str, type[Matcher]] = {"sift": SiftMatcher, "xfeat": XFeatMatcher}
 
 
 def make_matcher(name: str, **options: object) -> Matcher:
@@ -18,5 +19,5 @@ def make_matcher(name: str, **options: object) -> Matcher:
     return cls.from_options(**options)
 
 
-__all__ = ["MATCHERS", "Features", "Matcher", "Preprocess", "SiftConfig", "SiftMatcher", "make_matcher",
-           "radius_nms"]
+__all__ = ["MATCHERS", "Features", "Matcher", "Preprocess", "SiftConfig", "SiftMatcher", "XFeatConfig",
+           "XFeatMatcher", "make_matcher", "radius_nms"]
