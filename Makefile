@@ -19,8 +19,11 @@ demo: $(BIN)/.installed
 	$(BIN)/kr-sim paper $(DEMO) --overwrite
 	$(BIN)/kr-map $(DEMO)/fp1_300ft --map $(DEMO)/world/map.tif --index $(DEMO)/map_index.npz \
 	    -o $(DEMO)/dictionary.json --overwrite
-	$(BIN)/kr-locate $(DEMO)/fp2_300ft --dictionary $(DEMO)/dictionary.json --map $(DEMO)/world/map.tif \
-	    --truth $(DEMO)/fp2_300ft/truth.csv -o $(DEMO)/track_300ft.csv --overwrite
+	for ft in 300 200; do \
+	    $(BIN)/kr-locate $(DEMO)/fp2_$${ft}ft --dictionary $(DEMO)/dictionary.json --map $(DEMO)/world/map.tif \
+	        --truth $(DEMO)/fp2_$${ft}ft/truth.csv -o $(DEMO)/track_$${ft}ft.csv --overwrite || exit 1; \
+	done
+	$(BIN)/python examples/error_table.py $(DEMO)/track_300ft.csv $(DEMO)/track_200ft.csv
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

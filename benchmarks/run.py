@@ -290,7 +290,7 @@ def robustness_section(work: Path) -> list[str]:
               "| case | lock rate | mean error | median | max | frames/s |", "|---|---|---|---|---|---|"]
     flights = {}
     for k in (0, 3, 5, 7):
-        folder = setup / "fp2_300ft" if k == 0 else work / f"fp2_300ft_blur{k}"
+        folder = setup / "fp2_300ft" if k == 0 else work / f"table3_blur{k}"
         if k:
             simulate_flight(world, replace(base, blur=k), folder, progress=False)
         flights[k] = folder
