@@ -315,8 +315,8 @@ def robustness_section(work: Path) -> list[str]:
               "Each is Flight Path #2 re-flown with one change, localized against the Flight Path #1 dictionary "
               "(1280×720, 70° HFOV, 300 ft). The last row is the transfer case: another camera at another height.", "",
               *header]
-    for name, config in cases.items():
-        folder = work / ("case_" + "".join(c if c.isalnum() else "_" for c in name)[:40])
+    for number, (name, config) in enumerate(cases.items()):
+        folder = work / f"case{number}"
         simulate_flight(world, config, folder, progress=False)
         lines.append(_row(name, _locate(folder, dictionary, ref_map, index)))
     lines.append(_row("200 ft, with `--fallback sift` (where no cars are in view)",
