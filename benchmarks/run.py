@@ -230,8 +230,8 @@ def pipeline_section(work: Path) -> list[str]:
         lines.append(f"| {name[4:7]} ft | {t['frames']} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | "
                      f"{t['median_error_m']:.2f} m | {t['rmse_m']:.2f} m | {t['max_error_m']:.2f} m | {t['fps']:.2f} | "
                      f"{st['detect']:.2f} / {st['encode']:.2f} / {st['match']:.3f} / {st['pose']:.3f} s |")
-        for png in (out.with_suffix(".png"), out.with_name(out.stem + "_errors.png")):
-            save_png(IMG / f"{name}_{png.stem.split('_')[-1]}.png", cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB))
+        for png, kind in ((out.with_suffix(".png"), "track"), (out.with_name(out.stem + "_errors.png"), "errors")):
+            save_png(IMG / f"{name}_{kind}.png", cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB))
     lines += ["", "Paper (Table 2/3): 2.23 m at 300 ft, 3.36 m at 200 ft, 1.17 FPS.", "",
               "| 300 ft track | 300 ft error over time |", "|---|---|",
               "| ![track](img/fp2_300ft_track.png) | ![errors](img/fp2_300ft_errors.png) |", ""]
