@@ -129,19 +129,7 @@ def plot_track(path: str | Path, points: Sequence[TrackPoint], truth_rows: Seque
     # a figure shaped like the area, so a long flight line is not a thin strip in a square
     fig = Figure(figsize=(9.0, float(np.clip(8.0 * ground_aspect, 3.5, 9.0)) + 1.2), layout="constrained")
     ax = fig.add_subplot()
-    if ref_map is not None:
-        if u1 > u0 and v1 > v0:
-            ax.imshow(ref_map.read_window(u0, v0, u1, v1), extent=(u0, u1, v1, v0), interpolation="bilinear")
-        ax.set_xlim(u0, u1)
-        ax.set_ylim(v1, v0)
-        ax.set_xlabel("map column (px)")
-        ax.set_ylabel("map row (px)")
-    else:
-        ax.set_aspect(stretch)
-        ax.set_xlabel("longitude (deg)")
-        ax.set_ylabel("latitude (deg)")
-        ax.ticklabel_format(useOffset=False, style="plain")
-        ax.grid(True, alpha=0.3)
+    _backdrop(ax, ref_map, (u0, v0, u1, v1) if ref_map is not None else None, 1.0 if ref_map is not None else stretch)
     if ix.size:
         ax.scatter(ix, iy, marker="s", s=18, facecolor="white", edgecolor="black", linewidth=0.6,
                    label=f"key-regions ({ix.size})", zorder=2)
@@ -242,18 +230,7 @@ def draw_identities(path: str | Path, dictionary: IdentityDictionary, ref_map: R
             v0, v1 = max(0.0, np.floor(qy.min() - margin)), min(ref_map.height, np.ceil(qy.max() + margin))
         else:
             u0, v0, u1, v1 = 0.0, 0.0, float(ref_map.width), float(ref_map.height)
-        if u1 > u0 and v1 > v0:
-            ax.imshow(ref_map.read_window(u0, v0, u1, v1), extent=(u0, u1, v1, v0), interpolation="bilinear")
-            ax.set_xlim(u0, u1)
-            ax.set_ylim(v1, v0)
-        ax.set_xlabel("map column (px)")
-        ax.set_ylabel("map row (px)")
-    else:
-        ax.set_aspect(stretch)
-        ax.set_xlabel("longitude (deg)")
-        ax.set_ylabel("latitude (deg)")
-        ax.ticklabel_format(useOffset=False, style="plain")
-        ax.grid(True, alpha=0.3)
+    _backdrop(ax, ref_map, (u0, v0, u1, v1) if ref_map is not None else None, stretch)
     if counts.size:
         quads_xy = PolyCollection(np.stack([qx, qy], axis=-1), array=counts, cmap="viridis", facecolor="none",
                                   linewidth=1.2, zorder=3)   # no face: the colour map goes to the edges
@@ -270,3 +247,21 @@ def draw_identities(path: str | Path, dictionary: IdentityDictionary, ref_map: R
     ax.set_title(f"{dictionary.source.get('flight', 'dictionary')}: {counts.size} identities, {n_det} detections"
                  + (f" ({n_det / counts.size:.1f} per identity)" if counts.size else ""))
     return _save_figure(path, fig)
+
+
+def _backdrop(ax, ref_map, window, stretch: float) -> None:
+    """The map crop `window` (u0, v0, u1, v1) under a plot, or plain lat/lon axes without a map."""
+    if ref_map is not None:
+        u0, v0, u1, v1 = window
+        if u1 > u0 and v1 > v0:
+            ax.imshow(ref_map.read_window(u0, v0, u1, v1), extent=(u0, u1, v1, v0), interpolation="bilinear")
+            ax.set_xlim(u0, u1)
+            ax.set_ylim(v1, v0)
+        ax.set_xlabel("map column (px)")
+        ax.set_ylabel("map row (px)")
+    else:
+        ax.set_aspect(stretch)
+        ax.set_xlabel("longitude (deg)")
+        ax.set_ylabel("latitude (deg)")
+        ax.ticklabel_format(useOffset=False, style="plain")
+        ax.grid(True, alpha=0.3)
