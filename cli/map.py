@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from keyregion.calibration import Calibration, CalibrationConfig
 from keyregion.dictionary import IdentityDictionary
 from keyregion.encoders import OmniModeler
 from keyregion.flight import Flight
@@ -27,6 +28,9 @@ _defaults = MappingConfig()
               help="Reference map (GeoTIFF, or image + anchor JSON); needed by --georef keypoints.")
 @click.option("--georef", type=click.Choice(GEOREF_METHODS), default="keypoints", show_default=True,
               help="Georeference frames by keypoints against the map, or from the logged GPS/height/heading.")
+@click.option("--self-calibrate/--no-self-calibrate", default=True, show_default=True,
+              help="--georef telemetry: refine the logged camera attitudes (and the ground height) from "
+                   "matches between overlapping frames before projecting.")
 @click.option("--index", "index_path", type=click.Path(path_type=Path),
               help="Map index file (kr-index); built and saved here when missing.")
 @click.option("--iou-threshold", default=_defaults.iou_threshold, show_default=True,
@@ -49,7 +53,7 @@ _defaults = MappingConfig()
 @overwrite_option
 @quiet_option
 @json_option
-def map_command(flight_path, output, map_path, georef, index_path, iou_threshold, min_detections,
+def map_command(flight_path, output, map_path, georef, self_calibrate, index_path, iou_threshold, min_detections,
                 min_support, views_per_identity, detector, detections, model_path, config_path, classes, confidence, slice_size,
                 overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, encoder_from,
                 seed, png, overwrite, quiet, as_json) -> None:
@@ -67,17 +71,36 @@ def map_command(flight_path, output, map_path, georef, index_path, iou_threshold
     elif backbone_weights:
         config = MappingConfig(**{**config.__dict__, "encoder": {**config.encoder,
                                                                  "backbone_weights": str(backbone_weights)}})
-    georef = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet)
+    calibrate = CalibrationConfig() if self_calibrate and georef == "telemetry" else None
+    georef = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet, calibrate=calibrate)
     result = map_flight(flight, georef, source, config, encoder, progress=not quiet)
     result.dictionary.save(output, overwrite=overwrite)
     png = png or output.with_name(output.stem + "_identities.png")
     draw_identities(png, result.dictionary, ref_map)
     summary = {**result.summary(), "output": str(output), "png": str(png), "bytes": output.stat().st_size}
-    report(summary, as_json, [
+    lines = []
+    if calibrate is not None:
+        calibration = georef.calibration
+        summary["self_calibration"] = calibration.summary() if calibration else {"pairs": 0}
+        lines.append(calibration_line(calibration))
+    report(summary, as_json, [*lines,
         f"{summary['registered_frames']}/{summary['frames']} frames georeferenced ({georef.method}), "
         f"{summary['detections']} detections → {summary['identities']} identities "
         f"({summary['avg_detections']} detections each) in {summary['seconds']} s → {output}",
         f"identities on the map → {png}"])
+
+
+def calibration_line(calibration: Calibration | None) -> str:
+    """What self-calibration did, for a person."""
+    if calibration is None:
+        return "self-calibration: no overlapping frames matched; nadir poses from the log"
+    b, a = calibration.before.opposite, calibration.after.opposite
+    if not b.matches:
+        b, a = calibration.before.within, calibration.after.within
+    return (f"self-calibration ({calibration.model} model): {calibration.pairs} pairs, {calibration.matches} matches; "
+            f"one ground point seen twice {b.median_m:.1f} m apart (median, p90 {b.p90_m:.1f} m) → "
+            f"{a.median_m:.2f} m (p90 {a.p90_m:.2f} m); ground {calibration.ground_offset_m:+.1f} m from the "
+            "height reference")
 
 
 main = entry_point(map_command, "kr-map")

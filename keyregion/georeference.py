@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration import Calibration, CalibrationConfig, self_calibrate
 from .camera import Intrinsics, Pose, apply_homography, image_to_ground_homography
 from .errors import InputError
 from .flight import Flight, TelemetryRow
@@ -105,6 +106,8 @@ def from_telemetry(row: TelemetryRow, camera: Intrinsics, frame: LocalFrame) -> 
 class Georeferencer:
     """Georeferences the frames of one flight in order, by keypoints or by telemetry.
 
+    The telemetry way poses each camera from its row, refined by a `calibration` where one
+    was made (`calibration.py`: the unlogged camera attitude, from overlapping frames).
     The keypoint way tracks: each frame is searched around the last registered one (see
     `Registrar.register`), with a cold start over the whole map first and after a loss; the
     frame's ground resolution comes from the logged height where there is one (a barometer
@@ -112,14 +115,15 @@ class Georeferencer:
     """
 
     def __init__(self, method: str, camera: Intrinsics, frame: LocalFrame,
-                 ref_map: ReferenceMap | None = None, registrar: Registrar | None = None) -> None:
+                 ref_map: ReferenceMap | None = None, registrar: Registrar | None = None,
+                 calibration: Calibration | None = None) -> None:
         if method not in GEOREF_METHODS:
             raise InputError(f"georeferencing {method!r}: choose {' or '.join(GEOREF_METHODS)}")
         if method == "keypoints" and (ref_map is None or registrar is None):
             raise InputError("--georef keypoints needs a reference map (--map MAP); "
                              "without one use --georef telemetry")
         self.method, self.camera, self.frame = method, camera, frame
-        self.ref_map = ref_map
+        self.ref_map, self.calibration = ref_map, calibration
         self._tracker = Tracker(registrar) if registrar is not None else None
 
     @classmethod
@@ -131,15 +135,17 @@ class Georeferencer:
     def __call__(self, row: TelemetryRow, image: np.ndarray | None = None) -> FrameGeoref:
         """Georeference one frame (the keypoint way needs its pixels)."""
         if self.method == "telemetry":
-            return from_telemetry(row, self.camera, self.frame)
+            return from_telemetry(self.calibration.apply(row) if self.calibration else row, self.camera, self.frame)
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         return from_registration(row.frame, self._tracker(image, gsd), self.ref_map, self.frame)
 
 
 def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | None = None,
-                         index_path: str | Path | None = None, progress: bool = False) -> Georeferencer:
+                         index_path: str | Path | None = None, progress: bool = False,
+                         calibrate: CalibrationConfig | None = None) -> Georeferencer:
     """The georeferencer kr-map uses for `flight`: keypoints against `ref_map` (its index loaded
-    from `index_path`, or built and saved there), or telemetry in a frame at the first GPS fix."""
+    from `index_path`, or built and saved there), or telemetry in a frame at the first GPS fix,
+    self-calibrated by `calibrate` where that is given and frames overlap."""
     if method == "keypoints":
         if ref_map is None:
             raise InputError("--georef keypoints needs a reference map (--map MAP); without one use --georef telemetry")
@@ -149,4 +155,9 @@ def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | No
     if origin is None:
         raise InputError(f"{flight.root}: telemetry.csv has no GPS positions, which --georef telemetry needs; "
                          "use --georef keypoints with --map")
-    return Georeferencer(method, flight.camera, LocalFrame(*origin), ref_map)
+    frame = LocalFrame(*origin)
+    calibration = None
+    if calibrate is not None:
+        posed = [(row, pose) for row in flight.telemetry if (pose := telemetry_pose(row, frame)) is not None]
+        calibration = self_calibrate(flight, [r for r, _ in posed], [p for _, p in posed], calibrate)
+    return Georeferencer(method, flight.camera, frame, ref_map, calibration=calibration)

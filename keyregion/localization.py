@@ -44,7 +44,7 @@ from .errors import InputError
 from .filtering import FilterConfig, Measurement, TrackFilter
 from .flight import Flight, TelemetryRow, frame_name
 from .geo import LocalFrame, ReferenceMap
-from .registration import MapIndex, Registrar, RegistrarConfig, Tracker, camera_position
+from .registration import MapIndex, Registrar, RegistrarConfig, Tracker, WindowRegistrar, camera_position
 from .tracks import TrackPoint
 
 
@@ -158,6 +158,21 @@ class KeyRegionLocalizer:
         lat, lon = dictionary.centers_latlon().T
         self.centers = np.column_stack(self.frame.to_enu(lat, lon))
         self._rng = np.random.default_rng(config.seed)
+
+    @property
+    def warnings(self) -> list[str]:
+        """Settings under which most identities can never be matched (said before a flight runs for nothing):
+        a sparse photo survey sees each car only once or twice, and 3 of 5 neighbours cannot agree."""
+        k = min(self.config.k, len(self.vectors))
+        needed = math.ceil(self.config.prob_threshold * k - 1e-9)
+        views = np.bincount(self.owners, minlength=len(self.dictionary.identities))
+        reachable = float(np.mean(views >= needed))
+        if reachable >= 0.5:
+            return []
+        return [f"--prob-threshold {self.config.prob_threshold} with --k {k} needs {needed} of {k} neighbours on "
+                f"one identity, but only {reachable:.0%} of the identities have {needed} encoded views: "
+                f"lower --k (e.g. --k {max(1, int(np.median(views)))}) or --prob-threshold, "
+                f"or map with more --views-per-identity"]
 
     # -- re-identification -----------------------------------------------------------------
 
@@ -356,21 +371,26 @@ class KeyRegionLocalizer:
 
 class KeypointLocalizer:
     """kr-locate's keypoint mode: each frame registered to the reference map (`registration.py`,
-    the engine kr-map's keypoint georeferencing uses), the camera position from the homography."""
+    the engine kr-map's keypoint georeferencing uses), the camera position from the homography.
+
+    `index` is a map index (keypoint engines) or a ready registrar (a `WindowRegistrar` for
+    LoFTR). Until the tracker has a fix of its own, `near_en` (`--init`, the filter's
+    prediction) narrows its search; a dense matcher needs it to start at all."""
 
     needs_detections = False
 
-    def __init__(self, ref_map: ReferenceMap, index: MapIndex, camera: Intrinsics,
+    def __init__(self, ref_map: ReferenceMap, index: MapIndex | Registrar | WindowRegistrar, camera: Intrinsics,
                  config: RegistrarConfig | None = None, frame: LocalFrame | None = None) -> None:
         self.ref_map, self.camera, self.frame = ref_map, camera, frame or ref_map.frame
-        self.tracker = Tracker(Registrar(index, config=config))
+        self.tracker = Tracker(Registrar(index, config=config) if isinstance(index, MapIndex) else index)
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                near_en: tuple[float, float] | None = None, near_sigma_m: float = 0.0,
                near_heading_deg: float | None = None) -> Fix:
         start = time.perf_counter()
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
-        reg = self.tracker(image, gsd)
+        hint = None if near_en is None else tuple(map(float, self.ref_map.latlon_to_pixel(*self.frame.to_latlon(*near_en))))
+        reg = self.tracker(image, gsd, hint)
         seconds = {"register": time.perf_counter() - start}
         if not reg.ok:
             return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers, seconds=seconds)

@@ -31,7 +31,7 @@ from .camera import Intrinsics, apply_homography, pose_from_ground_homography
 from .errors import InputError
 from .fileio import atomic_path
 from .geo import ReferenceMap
-from .matchers import Features, Matcher, make_matcher, radius_nms
+from .matchers import Features, Matcher, PairMatcher, make_matcher, radius_nms
 
 INDEX_FORMAT = "keyregion-map-index"
 INDEX_VERSION = 1
@@ -96,8 +96,9 @@ class RegistrarConfig:
     footprint's half-diagonal, overlapping so that every footprint lies wholly inside one;
     tracking searches the prior's window grown by `track_margin_px` (about 22 m at 0.15 m/px,
     two frames of 10 m/s flight at 1 fps). `rotations_deg` re-extracts the frame turned by
-    quarter turns; SIFT is rotation invariant, so the default is no sweep. `recover_cold`
-    lets `track` retry a lost frame with a cold start.
+    quarter turns; the default is no sweep: SIFT is rotation invariant, and an engine that is
+    not (`Matcher.rotation_invariant` False) names the turns a frame is described at
+    (`frame_rotations_deg`). `recover_cold` lets `track` retry a lost frame with a cold start.
     """
 
     scale_pyramid: tuple[float, ...] = (1.0, 0.5, 0.25)
@@ -439,84 +440,31 @@ def _rotation_affine(k: int, w: int, h: int) -> np.ndarray:
 _ROTATE = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_COUNTERCLOCKWISE}
 
 
-class Registrar:
-    """Registers frames to a `MapIndex` with one `Matcher` (the one the index was built with)."""
+class _Fitter:
+    """The robust fit and its sanity checks, shared by the indexed and the windowed registrar."""
 
-    def __init__(self, index: MapIndex, matcher: Matcher | None = None, config: RegistrarConfig | None = None) -> None:
-        self.index = index
-        self.matcher = index.matcher() if matcher is None else matcher
-        index.check(matcher=self.matcher)
-        self.config = config or RegistrarConfig()
+    config: RegistrarConfig
 
-    # -- frame side ---------------------------------------------------------------------------
-
-    def _level_for(self, scale: float) -> tuple[int, float]:
-        """Finest index level at which the frame needs at most `max_upsample`; the resize factor."""
-        levels = range(self.index.n_levels)
-        level = next((lv for lv in levels if scale / 2.0**lv <= self.config.max_upsample), levels[-1])
-        return level, scale / 2.0**level
-
-    def _views(self, frame: np.ndarray, scales: list[float]) -> list[_View]:
-        h, w = frame.shape[:2]
-        views = []
-        for scale in scales:
-            level, f = self._level_for(scale)
-            size = (max(1, round(w * f)), max(1, round(h * f)))
-            interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
-            resized = cv2.resize(frame, size, interpolation=interp) if f != 1 else frame
-            fx, fy = size[0] / w, size[1] / h
-            for deg in self.config.rotations_deg:
-                k = (deg // 90) % 4
-                image = cv2.rotate(resized, _ROTATE[k]) if k else resized
-                feats = self.matcher.extract(image)
-                a = _rotation_affine(k, size[0], size[1])
-                uv = feats.keypoints @ a[:, :2].T + a[:, 2]
-                uv = uv / np.array([fx, fy])
-                views.append(_View(Features(uv, feats.descriptors, feats.scores), scale, level))
-        return views
-
-    # -- map side -----------------------------------------------------------------------------
-
-    def _footprint_radius(self, view: _View, frame_size: tuple[int, int]) -> float:
-        return view.scale * math.hypot(*frame_size) / 2.0
-
-    def _sector_centers(self, radius: float, footprint: float) -> list[tuple[float, float]]:
-        step = 2.0 * (radius - footprint)
-        nu = max(1, math.ceil(self.index.width / step))
-        nv = max(1, math.ceil(self.index.height / step))
-        return [((i + 0.5) * self.index.width / nu, (j + 0.5) * self.index.height / nv)
-                for j in range(nv) for i in range(nu)]
-
-    # -- geometry -----------------------------------------------------------------------------
-
-    def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str) -> Registration:
-        """Match, then fit a homography; when that fails, a similarity (see `RegistrarConfig`)."""
+    def _fit_points(self, src: np.ndarray, dst: np.ndarray, expected_scale: float, base: dict) -> Registration:
+        """A homography from frame pixels `src` to map pixels `dst`; when that fails, a similarity."""
         cfg = self.config
-        base = {"mode": mode, "frame_size": frame_size, "frame_features": len(view.features),
-                "map_features": len(window.features), "level": view.level}
-        if len(view.features) == 0:
-            return Registration(False, "no features in the frame (blank or featureless)", **base)
-        if len(window.features) == 0:
-            return Registration(False, "no map features in the searched window", **base)
-        pairs = self.matcher.match(view.features, window.features)
-        base["matches"] = len(pairs)
+        base = {**base, "matches": len(src)}
         needed = max(4, min(cfg.min_inliers, cfg.min_similarity_inliers or cfg.min_inliers))
-        if len(pairs) < needed:
-            return Registration(False, f"{len(pairs)} matches < {needed}", **base)
-        src = view.features.keypoints[pairs[:, 0]].astype(np.float64)
-        dst = window.features.keypoints[pairs[:, 1]].astype(np.float64)
-        thr = cfg.ransac_threshold_px * 2.0**view.level
+        if len(src) < needed:
+            return Registration(False, f"{len(src)} matches < {needed}", **base)
+        src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+        thr = cfg.ransac_threshold_px * 2.0**base["level"]
         cv2.setRNGSeed(cfg.seed)
         hom, _ = cv2.findHomography(src, dst, _RANSAC[cfg.ransac], thr, maxIters=cfg.ransac_max_iters,
                                     confidence=cfg.ransac_confidence)
-        reg = self._verify(hom, src, dst, thr, cfg.min_inliers, view.scale, base, "homography")
+        reg = self._verify(hom, src, dst, thr, cfg.min_inliers, expected_scale, base, "homography")
         if reg.ok or not cfg.min_similarity_inliers:
             return reg
         cv2.setRNGSeed(cfg.seed)
         sim, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=thr,
                                              maxIters=cfg.ransac_max_iters, confidence=cfg.ransac_confidence)
         sim = None if sim is None else np.vstack([sim, [0.0, 0.0, 1.0]])
-        fallback = self._verify(sim, src, dst, thr, cfg.min_similarity_inliers, view.scale, base, "similarity")
+        fallback = self._verify(sim, src, dst, thr, cfg.min_similarity_inliers, expected_scale, base, "similarity")
         return fallback if fallback.ok else replace(reg, reason=f"{reg.reason}; similarity: {fallback.reason}")
 
     def _verify(self, hom: np.ndarray | None, src: np.ndarray, dst: np.ndarray, thr: float, min_inliers: int,
@@ -543,6 +491,80 @@ class Registrar:
         reason = _footprint_problem(hom, base["frame_size"], expected_scale, self.config)
         return Registration(not reason, reason, None if reason else hom, **base)
 
+
+class Registrar(_Fitter):
+    """Registers frames to a `MapIndex` with one `Matcher` (the one the index was built with)."""
+
+    def __init__(self, index: MapIndex, matcher: Matcher | None = None, config: RegistrarConfig | None = None) -> None:
+        self.index = index
+        self.matcher = index.matcher() if matcher is None else matcher
+        index.check(matcher=self.matcher)
+        self.config = config or RegistrarConfig()
+
+    # -- frame side ---------------------------------------------------------------------------
+
+    def _level_for(self, scale: float) -> tuple[int, float]:
+        """Finest index level at which the frame needs at most `max_upsample`; the resize factor."""
+        levels = range(self.index.n_levels)
+        level = next((lv for lv in levels if scale / 2.0**lv <= self.config.max_upsample), levels[-1])
+        return level, scale / 2.0**level
+
+    def _turns(self, prior: tuple[float, float] | Registration | None) -> tuple[int, ...]:
+        """Turns the frame is described at: none for a rotation-invariant engine; else the
+        engine's sweep, or when tracking only its turn nearest the previous frame's heading
+        (frames of one flight turn little between fixes; XFeat then extracts a quarter as much)."""
+        if self.matcher.rotation_invariant:
+            return (0,)
+        turns = self.matcher.frame_rotations_deg
+        if isinstance(prior, Registration):
+            return (min(turns, key=lambda t: abs((t - prior.rotation_deg + 180.0) % 360.0 - 180.0)),)
+        return turns
+
+    def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...]) -> list[_View]:
+        h, w = frame.shape[:2]
+        views = []
+        for scale in scales:
+            level, f = self._level_for(scale)
+            size = (max(1, round(w * f)), max(1, round(h * f)))
+            interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+            resized = cv2.resize(frame, size, interpolation=interp) if f != 1 else frame
+            fx, fy = size[0] / w, size[1] / h
+            for deg in self.config.rotations_deg:
+                k = (deg // 90) % 4
+                image = cv2.rotate(resized, _ROTATE[k]) if k else resized
+                feats = self.matcher.extract_turned(image, turns)
+                a = _rotation_affine(k, size[0], size[1])
+                uv = feats.keypoints @ a[:, :2].T + a[:, 2]
+                uv = uv / np.array([fx, fy])
+                views.append(_View(Features(uv, feats.descriptors, feats.scores), scale, level))
+        return views
+
+    # -- map side -----------------------------------------------------------------------------
+
+    def _footprint_radius(self, view: _View, frame_size: tuple[int, int]) -> float:
+        return view.scale * math.hypot(*frame_size) / 2.0
+
+    def _sector_centers(self, radius: float, footprint: float) -> list[tuple[float, float]]:
+        step = 2.0 * (radius - footprint)
+        nu = max(1, math.ceil(self.index.width / step))
+        nv = max(1, math.ceil(self.index.height / step))
+        return [((i + 0.5) * self.index.width / nu, (j + 0.5) * self.index.height / nv)
+                for j in range(nv) for i in range(nu)]
+
+    # -- geometry -----------------------------------------------------------------------------
+
+    def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str) -> Registration:
+        """Match, then fit a homography; when that fails, a similarity (see `RegistrarConfig`)."""
+        base = {"mode": mode, "frame_size": frame_size, "frame_features": len(view.features),
+                "map_features": len(window.features), "level": view.level}
+        if len(view.features) == 0:
+            return Registration(False, "no features in the frame (blank or featureless)", **base)
+        if len(window.features) == 0:
+            return Registration(False, "no map features in the searched window", **base)
+        pairs = self.matcher.match(view.features, window.features)
+        return self._fit_points(view.features.keypoints[pairs[:, 0]], window.features.keypoints[pairs[:, 1]],
+                                view.scale, base)
+
     # -- entry points -------------------------------------------------------------------------
 
     def register(self, frame_rgb: np.ndarray, prior: tuple[float, float] | Registration | None = None,
@@ -556,11 +578,7 @@ class Registrar:
         Either way the window grows by `track_margin_px` for the motion between frames.
         """
         start = time.perf_counter()
-        frame = np.asarray(frame_rgb)
-        if frame.ndim not in (2, 3) or frame.dtype != np.uint8 or min(frame.shape[:2]) < 16:
-            raise InputError(f"expected a uint8 RGB or grey frame of at least 16x16, got {frame.dtype} {frame.shape}")
-        if frame_gsd_m is not None and not frame_gsd_m > 0:
-            raise InputError(f"frame_gsd_m must be > 0, got {frame_gsd_m}")
+        frame = _checked_frame(frame_rgb, frame_gsd_m)
         size = (frame.shape[1], frame.shape[0])
         cfg, mode = self.config, "cold" if prior is None else "track"
         if frame_gsd_m is not None:
@@ -570,7 +588,7 @@ class Registrar:
         else:
             scales = list(cfg.scale_pyramid)
         best: Registration | None = None
-        for view in self._views(frame, scales):
+        for view in self._views(frame, scales, self._turns(prior)):
             footprint = self._footprint_radius(view, size)
             track_radius = footprint + cfg.track_margin_px
             if prior is None:
@@ -597,17 +615,108 @@ class Registrar:
             yield tracker(frame, gsd)
 
 
+def _checked_frame(frame_rgb: np.ndarray, frame_gsd_m: float | None) -> np.ndarray:
+    frame = np.asarray(frame_rgb)
+    if frame.ndim not in (2, 3) or frame.dtype != np.uint8 or min(frame.shape[:2]) < 16:
+        raise InputError(f"expected a uint8 RGB or grey frame of at least 16x16, got {frame.dtype} {frame.shape}")
+    if frame_gsd_m is not None and not frame_gsd_m > 0:
+        raise InputError(f"frame_gsd_m must be > 0, got {frame_gsd_m}")
+    return frame
+
+
+COLD_START_HELP = ("a dense matcher has no map index to search from no prior: pass --init LAT,LON (a rough "
+                   "start), or start the flight with an indexed engine (sift, xfeat) and hand over its fix")
+
+
+class WindowRegistrar(_Fitter):
+    """Registers frames with a detector-free `PairMatcher` (LoFTR) against map windows.
+
+    There is no index: the map is rendered around a prior into the frame's own pixel grid
+    (its ground scale, and its heading where the prior knows it), grown by `track_margin_px`
+    map pixels on every side, and the two images are matched as a pair. The VNS report's
+    findings are built in: compatible ground scales (the map is resampled to the frame's) and
+    raw grey input (the engine's own `Preprocess`). A previous `Registration` gives one
+    window, through its homography; a map pixel (u, v) gives one north-up-relative window per
+    turn of the engine's `frame_rotations_deg` and needs the frame's ground resolution. A cold
+    start without a prior is refused with `COLD_START_HELP`: sweeping a 500 m map at 0.15 m/px
+    would take ~36 windows x 4 turns, about 10 min per frame for LoFTR on 2 cores.
+    """
+
+    def __init__(self, ref_map: ReferenceMap, matcher: PairMatcher, config: RegistrarConfig | None = None) -> None:
+        self.ref_map, self.matcher = ref_map, matcher
+        self.config = config or RegistrarConfig()
+
+    def _hypotheses(self, prior: tuple[float, float] | Registration, size: tuple[int, int],
+                    frame_gsd_m: float | None) -> tuple[list[np.ndarray], float] | str:
+        """Frame px -> map px homographies to render windows with, and the expected scale; or why none."""
+        if isinstance(prior, Registration):
+            if not prior.ok:
+                raise ValueError(f"a prior registration must be ok, got one that failed ({prior.reason})")
+            return [prior.homography], prior.scale
+        if frame_gsd_m is None:
+            return "a position prior needs the frame's ground resolution (the barometric height)"
+        scale = frame_gsd_m / self.ref_map.gsd_m
+        w, h = size
+        centre = np.array([[1.0, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1]])
+        hyps = []
+        for deg in (0,) if self.matcher.rotation_invariant else self.matcher.frame_rotations_deg:
+            c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+            hyps.append(np.array([[scale * c, -scale * s, prior[0]], [scale * s, scale * c, prior[1]], [0, 0, 1]])
+                        @ centre)
+        return hyps, scale
+
+    def _window(self, hom: np.ndarray, size: tuple[int, int], margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """The map seen through `hom` over the frame grown by `margin` frame px, and the window
+        px -> map px homography."""
+        w, h = size
+        to_map = hom @ np.array([[1.0, 0, -margin], [0, 1, -margin], [0, 0, 1]])
+        out = (round(w + 2 * margin), round(h + 2 * margin))
+        quad = apply_homography(to_map, np.array([[0.0, 0], [out[0], 0], [out[0], out[1]], [0, out[1]]]))
+        u0, v0 = (max(0, math.floor(x)) for x in quad.min(axis=0))
+        patch = self.ref_map.read_window(u0, v0, *quad.max(axis=0))
+        if patch.size == 0:
+            return np.zeros((out[1], out[0], 3), np.uint8), to_map
+        # window px -> patch px, for OpenCV's integer pixel centres
+        half = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+        to_patch = np.linalg.inv(half) @ np.array([[1.0, 0, -u0], [0, 1, -v0], [0, 0, 1]]) @ to_map @ half
+        window = cv2.warpPerspective(patch, to_patch, out, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        return window, to_map
+
+    def register(self, frame_rgb: np.ndarray, prior: tuple[float, float] | Registration | None = None,
+                 frame_gsd_m: float | None = None) -> Registration:
+        """Register one frame in the window(s) around `prior` (see the class docstring)."""
+        start = time.perf_counter()
+        frame = _checked_frame(frame_rgb, frame_gsd_m)
+        size = (frame.shape[1], frame.shape[0])
+        base = {"mode": "cold" if prior is None else "track", "frame_size": size}
+        found = COLD_START_HELP if prior is None else self._hypotheses(prior, size, frame_gsd_m)
+        if isinstance(found, str):
+            return Registration(False, found, seconds=time.perf_counter() - start, **base)
+        hyps, scale = found
+        best: Registration | None = None
+        for hom in hyps:
+            window, to_map = self._window(hom, size, self.config.track_margin_px / scale)
+            kp_frame, kp_window, _ = self.matcher.match_pair(frame, window)
+            reg = self._fit_points(kp_frame, apply_homography(to_map, kp_window).reshape(-1, 2), scale,
+                                   {**base, "frame_features": len(kp_frame), "map_features": len(kp_window),
+                                    "level": 0})
+            best = _better(best, reg)
+        return replace(best, seconds=time.perf_counter() - start)
+
+
 class Tracker:
     """Registers successive frames of one flight: each frame is searched around the last
-    registered one; a lost frame retries a cold start when `recover_cold` is set."""
+    registered one, or around `hint` (a map pixel: `--init`, the filter's prediction) before
+    the first; a lost frame retries a cold start when `recover_cold` is set."""
 
-    def __init__(self, registrar: Registrar) -> None:
+    def __init__(self, registrar: Registrar | WindowRegistrar) -> None:
         self.registrar = registrar
         self.prior: Registration | None = None
 
-    def __call__(self, frame: np.ndarray, frame_gsd_m: float | None = None) -> Registration:
-        reg = self.registrar.register(frame, self.prior, frame_gsd_m)
-        if not reg.ok and self.prior is not None and self.registrar.config.recover_cold:
+    def __call__(self, frame: np.ndarray, frame_gsd_m: float | None = None,
+                 hint: tuple[float, float] | None = None) -> Registration:
+        reg = self.registrar.register(frame, self.prior if self.prior is not None else hint, frame_gsd_m)
+        if not reg.ok and (self.prior is not None or hint is not None) and self.registrar.config.recover_cold:
             cold = self.registrar.register(frame, None, frame_gsd_m)
             reg = replace(cold, seconds=cold.seconds + reg.seconds) if cold.ok else reg
         if reg.ok:
@@ -670,5 +779,5 @@ def _footprint_problem(hom: np.ndarray, frame_size: tuple[int, int], expected_sc
     return ""
 
 
-__all__ = ["CameraFix", "IndexConfig", "MapIndex", "MapWindow", "Registrar", "RegistrarConfig", "Registration",
-           "camera_position", "frame_center", "frame_to_map_points"]
+__all__ = ["COLD_START_HELP", "CameraFix", "IndexConfig", "MapIndex", "MapWindow", "Registrar", "RegistrarConfig",
+           "Registration", "Tracker", "WindowRegistrar", "camera_position", "frame_center", "frame_to_map_points"]

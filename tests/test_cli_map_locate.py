@@ -64,7 +64,7 @@ def locate_args(flight: Path, dictionary: Path, output: Path, *extra) -> list:
 def kr_mapped(mapping_flight, mapped, tmp_path_factory):
     """kr-map --georef telemetry --detections …: (exit code, summary, stderr, dictionary path)."""
     out = tmp_path_factory.mktemp("kr-map") / "dict.json"
-    code, stdout, err = run(kr_map, [mapping_flight, "-o", out, "--georef", "telemetry",
+    code, stdout, err = run(kr_map, [mapping_flight, "-o", out, "--georef", "telemetry", "--no-self-calibrate",
                                      "--detections", mapping_flight / DETECTIONS, "--encoder-from", mapped[1],
                                      "-q", "--json"])
     assert code == 0, err

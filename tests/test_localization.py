@@ -138,6 +138,12 @@ def test_match_searches_only_the_candidate_identities(encoder_state):
     assert loc.match(queries(1.0), candidates=np.array([], int)) == []
 
 
+def test_a_threshold_most_identities_cannot_reach_is_warned_about(encoder_state):
+    # identities have at most 3 encoded views: 4 of 5 neighbours on one identity are impossible
+    assert "only 0% of the identities" in localizer(encoder_state, LocateConfig(prob_threshold=0.8)).warnings[0]
+    assert localizer(encoder_state, LocateConfig(prob_threshold=0.6)).warnings == []
+
+
 def test_a_dictionary_without_descriptors_cannot_localize(encoder_state):
     empty = make_dictionary(encoder_state)
     for ident in empty.identities:

@@ -58,17 +58,19 @@ def test_features_are_normalised_capped_and_strongest_first(matcher, texture):
     assert np.all(np.diff(feats.scores) <= 0) and feats.scores.min() > 0
     assert feats.keypoints.min() >= 0 and feats.keypoints.max() <= 256
     assert len(matcher.extract(tile, max_features=0)) == 0
-    # a frame (no cap given) is described at each quarter turn, up to top_k per turn
-    frame = make_matcher("xfeat", top_k=100).extract(tile)
+    # XFeat says it is not rotation invariant: a frame is described at each quarter turn, up to top_k per turn
+    few = make_matcher("xfeat", top_k=100)
+    assert not few.rotation_invariant and few.frame_rotations_deg == (0, 90, 180, 270)
+    frame = few.extract_turned(tile, few.frame_rotations_deg)
     assert 300 <= len(frame) <= 400 and np.all(np.diff(frame.scores) <= 0)
-    assert len(make_matcher("xfeat", top_k=100, rotations_deg=(0,)).extract(tile)) <= 100
+    assert len(few.extract(tile)) <= 100
 
 
 def test_a_frame_matches_its_turned_and_shifted_copy_by_one_homography(matcher, texture):
     frame = texture[40:280, 30:350]
     copy = cv2.rotate(texture[:384, :384], cv2.ROTATE_90_CLOCKWISE)[20:340, 10:330]
     truth = np.array([[0.0, 1, -10], [-1, 0, 334], [0, 0, 1]])  # copy px -> frame px (pixel-centred)
-    a, b = matcher.extract(frame), matcher.extract(copy, max_features=1500)
+    a, b = matcher.extract_turned(frame, matcher.frame_rotations_deg), matcher.extract(copy, max_features=1500)
     pairs = matcher.match(a, b)
     assert pairs.dtype == np.int64 and pairs.shape[1] == 2 and len(pairs) >= 50
     assert len(np.unique(pairs[:, 0])) == len(pairs) and len(np.unique(pairs[:, 1])) == len(pairs)  # mutual
@@ -86,7 +88,7 @@ def test_a_frame_off_every_quarter_turn_matches_when_described_at_its_angle(matc
     tile = matcher.extract(texture, max_features=3000)
 
     def inliers(m):
-        feats = m.extract(frame)
+        feats = m.extract_turned(frame, m.frame_rotations_deg)
         pairs = m.match(feats, tile)
         src, dst = feats.keypoints[pairs[:, 0]], tile.keypoints[pairs[:, 1]]
         err = np.linalg.norm(cv2.perspectiveTransform(src[None].astype(np.float64), hom)[0] - dst, axis=1)
@@ -136,3 +138,16 @@ def test_a_turned_frame_registers_to_its_map_through_the_index(matcher, texture,
     assert reg.inliers >= 60
     assert _corner_error(reg, hom) < 1.5
     assert reg.rotation_deg % 360 == pytest.approx(100.0, abs=1.0)
+
+
+def test_a_tracked_frame_is_described_only_at_the_turn_nearest_its_last_heading(matcher, texture):
+    index = MapIndex.build(_map(texture), matcher, INDEX)
+    hom = _true_homography((250.0, 270.0), angle_deg=100.0, scale=0.9)
+    registrar = Registrar(index)
+    cold = registrar.register(_warp(texture, hom), frame_gsd_m=0.9 * MAP_GSD)
+    assert cold.ok, cold.reason
+    tracked = registrar.register(_warp(texture, hom), cold, 0.9 * MAP_GSD)
+    assert tracked.ok, tracked.reason
+    assert tracked.frame_features <= matcher.config.top_k < cold.frame_features
+    assert _corner_error(tracked, hom) < 1.5
+    assert registrar._turns(tracked) == (90,) and registrar._turns((250.0, 270.0)) == (0, 90, 180, 270)

@@ -72,7 +72,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     `crop_size`, `target_gsd_m` and `half_turn`) or plain RGB uint8 arrays of one car each,
     which are canonicalised here. Sentences are float32 and L2-normalised, so a dot product
     is their cosine similarity. Defaults are the best of the re-identification benchmark on
-    the simulator (`benchmarks/reid.py`); `colour_weight` scales a block of the car body's HSV
+    the simulator (`keyregion/bench/reid.py`); `colour_weight` scales a block of the car body's HSV
     histogram against the unit-norm word histograms of the layers.
     """
 

@@ -1,23 +1,31 @@
-"""Keypoint engines behind one interface, picked by name (hloc-style plug-in folder)."""
+"""Matching engines behind one interface, picked by name (hloc-style plug-in folder).
+
+`MATCHERS` hold keypoint engines, whose map features are indexed once (kr-index);
+`PAIR_MATCHERS` hold detector-free ones (LoFTR), which match a frame against a map window.
+"""
 
 from __future__ import annotations
 
 from ..errors import InputError
-from .base import Features, Matcher, Preprocess, radius_nms
+from .base import Engine, Features, Matcher, PairMatcher, Preprocess, radius_nms
+from .loftr import LoFTRConfig, LoFTRMatcher
 from .sift import SiftConfig, SiftMatcher
 from .xfeat import XFeatConfig, XFeatMatcher
 
 MATCHERS: dict[str, type[Matcher]] = {"sift": SiftMatcher, "xfeat": XFeatMatcher}
+PAIR_MATCHERS: dict[str, type[PairMatcher]] = {"loftr": LoFTRMatcher}
+ENGINES: dict[str, type[Engine]] = {**MATCHERS, **PAIR_MATCHERS}
 
 
-def make_matcher(name: str, **options: object) -> Matcher:
-    """The engine registered as `name`, built from flat options (see `Matcher.from_options`)."""
+def make_matcher(name: str, **options: object) -> Engine:
+    """The engine registered as `name`, built from flat options (see `Engine.from_options`)."""
     try:
-        cls = MATCHERS[name]
+        cls = ENGINES[name]
     except KeyError:
-        raise InputError(f"unknown matcher {name!r}; choose one of {', '.join(sorted(MATCHERS))}") from None
+        raise InputError(f"unknown matcher {name!r}; choose one of {', '.join(sorted(ENGINES))}") from None
     return cls.from_options(**options)
 
 
-__all__ = ["MATCHERS", "Features", "Matcher", "Preprocess", "SiftConfig", "SiftMatcher", "XFeatConfig",
-           "XFeatMatcher", "make_matcher", "radius_nms"]
+__all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LoFTRConfig", "LoFTRMatcher", "Matcher",
+           "PairMatcher", "Preprocess", "SiftConfig", "SiftMatcher", "XFeatConfig", "XFeatMatcher", "make_matcher",
+           "radius_nms"]

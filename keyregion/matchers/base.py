@@ -9,7 +9,9 @@ measured default.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import ClassVar
 
@@ -18,6 +20,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+
+_ROTATE = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_COUNTERCLOCKWISE}
+_TURN_MARGIN_PX = 8.0
 
 
 @dataclass(frozen=True)
@@ -94,25 +99,52 @@ def radius_nms(keypoints: np.ndarray, scores: np.ndarray, radius: float) -> np.n
     return np.sort(order[keep])
 
 
-class Matcher(ABC):
-    """A keypoint engine: `extract` features of one image, `match` two feature sets.
+def unrotate(uv: np.ndarray, k: int, w: int, h: int) -> np.ndarray:
+    """Pixels of the image turned by k quarter turns clockwise back to the (w, h) original."""
+    x, y = uv[:, 0], uv[:, 1]
+    out = [(x, y), (y, h - x), (w - x, h - y), (w - y, x)][k % 4]
+    return np.column_stack(out).astype(np.float32)
+
+
+def turn_image(image: np.ndarray, deg: int) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """The image turned clockwise by `deg` on a canvas that holds it whole, and a function that
+    maps pixels of the turned image back to the original (quarter turns are exact)."""
+    h, w = image.shape[:2]
+    if deg % 90 == 0:
+        k = (deg // 90) % 4
+        return (cv2.rotate(image, _ROTATE[k]) if k else image), (lambda uv: unrotate(uv, k, w, h))
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    rot = np.array([[c, -s], [s, c]])
+    size = (math.ceil(abs(c) * w + abs(s) * h), math.ceil(abs(s) * w + abs(c) * h))
+    centre, new_centre = np.array([w, h]) / 2.0, np.array(size) / 2.0
+    # pixel-centred x' = R (x - centre) + new_centre, written for OpenCV's integer pixel centres
+    m = np.hstack([rot, (rot @ (0.5 - centre) + new_centre - 0.5)[:, None]])
+    turned = cv2.warpAffine(image, m, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    return turned, lambda uv: ((uv - new_centre) @ rot + centre).astype(np.float32)  # R^T (x' - c') + c
+
+
+class Engine(ABC):
+    """What every matching engine shares: a name, its knobs, its image conditioning and
+    whether its descriptions survive a rotation.
 
     Subclasses set `name` (the registry key), `config_class` (a frozen dataclass of their
-    knobs) and `default_preprocess` (chosen by measurement for that engine).
+    knobs), `default_preprocess` (chosen by measurement for that engine) and
+    `rotation_invariant`.
     """
 
     name: ClassVar[str]
     config_class: ClassVar[type]
     default_preprocess: ClassVar[Preprocess] = Preprocess()
-    query_options: ClassVar[frozenset[str]] = frozenset()
-    """Config fields that do not change the features of an indexed map (matching, frame caps)."""
+    rotation_invariant: ClassVar[bool] = True
+    """False: what the engine sees changes with the image's rotation, so a frame of unknown
+    heading must be tried at the turns of `frame_rotations_deg` against a north-up map."""
 
     def __init__(self, config: object | None = None, preprocess: Preprocess | None = None) -> None:
         self.config = self.config_class() if config is None else config
         self.preprocess = self.default_preprocess if preprocess is None else preprocess
 
     @classmethod
-    def from_options(cls, **options: object) -> Matcher:
+    def from_options(cls, **options: object) -> Engine:
         """Build from flat keyword options: `Preprocess` fields (e.g. ``clahe=False``) and the
         engine's config fields; an unknown key raises InputError naming the valid ones."""
         pre_keys = {f.name for f in fields(Preprocess)}
@@ -125,6 +157,32 @@ class Matcher(ABC):
         cfg = {k: v for k, v in options.items() if k in cfg_keys}
         return cls(cls.config_class(**cfg), replace(cls.default_preprocess, **pre))
 
+    @property
+    def frame_rotations_deg(self) -> tuple[int, ...]:
+        """Clockwise turns a frame of unknown heading is tried at: none for an invariant engine."""
+        return (0,)
+
+
+class PairMatcher(Engine):
+    """A detector-free engine (LoFTR): correspondences of two images at once, no features to
+    index, so it matches a frame against a map window rendered for it (`WindowRegistrar`)."""
+
+    @abstractmethod
+    def match_pair(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 2) float32 pixels in `a`, the (N, 2) pixels they match in `b` and (N,) confidences;
+        both images grey or RGB uint8 at compatible ground scales."""
+
+
+class Matcher(Engine):
+    """A keypoint engine: `extract` features of one image, `match` two feature sets.
+
+    `extract` always describes the image as it is; a caller with a frame of unknown heading
+    asks `frame_rotations_deg` and describes it with `extract_turned`.
+    """
+
+    query_options: ClassVar[frozenset[str]] = frozenset()
+    """Config fields that do not change the features of an indexed map (matching, frame caps)."""
+
     @abstractmethod
     def extract(self, image: np.ndarray, max_features: int | None = None) -> Features:
         """Features of a grey or RGB uint8 image; `max_features` caps the count (strongest kept)."""
@@ -132,6 +190,31 @@ class Matcher(ABC):
     @abstractmethod
     def match(self, a: Features, b: Features) -> np.ndarray:
         """(M, 2) int index pairs (i into `a`, j into `b`) of putative correspondences."""
+
+    def extract_turned(self, image: np.ndarray, rotations_deg: tuple[int, ...],
+                       max_features: int | None = None) -> Features:
+        """Features of the image described at each clockwise turn, all in the image's own
+        pixels, strongest first; matching then picks the turn that fits the map. Keypoints of
+        a non-quarter turn within `_TURN_MARGIN_PX` of the image's edge (the canvas fill) are dropped."""
+        turns = tuple(dict.fromkeys(int(r) % 360 for r in rotations_deg))
+        if turns == (0,):
+            return self.extract(image, max_features)
+        h, w = image.shape[:2]
+        parts = []
+        for deg in turns:
+            turned, back = turn_image(image, deg)
+            feats = self.extract(turned, max_features)
+            uv = back(feats.keypoints)
+            inside = np.ones(len(uv), bool)
+            if deg % 90:
+                e = _TURN_MARGIN_PX
+                inside = (uv[:, 0] >= e) & (uv[:, 0] <= w - e) & (uv[:, 1] >= e) & (uv[:, 1] <= h - e)
+            parts.append(Features(uv[inside], feats.descriptors[inside],
+                                  None if feats.scores is None else feats.scores[inside]))
+        scores = None if any(p.scores is None for p in parts) else np.concatenate([p.scores for p in parts])
+        feats = Features(np.concatenate([p.keypoints for p in parts]), np.concatenate([p.descriptors for p in parts]),
+                         scores)
+        return feats if scores is None else feats.subset(np.argsort(-scores, kind="stable"))
 
     def fingerprint(self) -> dict:
         """Everything that changes the features, so an index built otherwise is detected as stale."""

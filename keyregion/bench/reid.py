@@ -10,7 +10,7 @@
   `fp2_300ft` (another path, heading and height), each in its most central view. The
   Omni-Modeler is fitted on the mapping flight's crops, unannotated.
 
-    python benchmarks/reid.py --columbus DIR --paper DIR
+    python -m keyregion.bench.reid --columbus DIR --paper DIR
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 import torch
 
-from keyregion.encoders.colour import hsv_histogram
-from keyregion.encoders.omni import OmniModeler
-from keyregion.encoders.vgg import random_vgg11
+from ..encoders.colour import hsv_histogram
+from ..encoders.omni import OmniModeler
+from ..encoders.vgg import random_vgg11
 
 COLUMBUS_HFOV_DEG = 70.0  # not stated by the data set; 70° puts its ~80 px boxes at ~5 m cars
 

@@ -1,0 +1,154 @@
+"""Real UAV-to-satellite registration: which engine registers each UAV image to its satellite crop.
+
+    python benchmarks/satellite_pairs.py [--data DIR]
+
+Data: `shared/data/real/uav-satellite-pairs` (evaluation only; read in place, never copied).
+Each UAV image is registered as a frame by the production `Registrar` at a cold start with
+unknown scale (the satellite image is the map), and the provided correspondences are
+reprojected through the homography it returns. They are themselves noisy (a homography fitted
+to them leaves a median of ~4 px), so that floor is printed beside the engines.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from affine import Affine
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "real" / "uav-satellite-pairs"
+SCALES = (1.41, 1.0, 0.71, 0.5)  # satellite px per UAV px, unknown: swept in sqrt(2) steps
+ENGINES = {"SIFT, CLAHE": ("sift", {"clahe": True}), "SIFT, raw": ("sift", {"clahe": False}),
+           "XFeat, raw": ("xfeat", {"clahe": False}), "XFeat, CLAHE": ("xfeat", {"clahe": True})}
+
+
+@dataclass(frozen=True)
+class Pair:
+    name: str
+    uav: Path
+    satellite: Path
+    query: Path | None  # correspondences in the UAV image
+    reference: Path | None  # the same points in the satellite image
+    gsd_m: float | None  # satellite metres per pixel, where known
+
+
+def example_gsd_m(meta: Path, width: int, height: int) -> float:
+    """Mean metres per pixel of exampleOfData/satellite.png from its corner lat/lons (metaData)."""
+    from keyregion.geo import ground_distance_m
+
+    (lat0, lon0), (lat1, lon1) = (tuple(map(float, line.split())) for line in meta.read_text().splitlines()[:2])
+    return (ground_distance_m(lat0, lon0, lat1, lon0) / height + ground_distance_m(lat0, lon0, lat0, lon1) / width) / 2
+
+
+def pairs(data: Path) -> list[Pair]:
+    ex = data / "exampleOfData"
+    sat = cv2.imread(str(ex / "satellite.png"))
+    return [Pair("aer_1 → sat_1", data / "aer_1.png", data / "sat_1.png", data / "matched_kpts_query",
+                 data / "matched_kpts_reference", None),
+            Pair("exampleOfData uav → satellite", ex / "uav.png", ex / "satellite.png", ex / "matched_kpts_query",
+                 ex / "matched_kpts_reference", example_gsd_m(ex / "metaData", sat.shape[1], sat.shape[0])),
+            Pair("aer_2 → sat_2", data / "aer_2.png", data / "sat_2.png", None, None, None)]
+
+
+def rgb(path: Path) -> np.ndarray:
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
+def errors_px(hom: np.ndarray, query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Distances (satellite px) between the reference points and the query points mapped by `hom`
+    (integer pixel indices, so +0.5 puts them at keyregion's pixel centres)."""
+    mapped = cv2.perspectiveTransform((query + 0.5)[None].astype(np.float64), hom)[0]
+    return np.linalg.norm(mapped - (reference + 0.5), axis=1)
+
+
+def stats(err: np.ndarray, gsd_m: float | None) -> str:
+    cells = [f"{np.median(err):.1f} / {err.mean():.1f} / {np.percentile(err, 90):.1f}"]
+    scale = gsd_m or math.nan
+    cells.append("–" if gsd_m is None else f"{np.median(err) * scale:.1f} / {err.mean() * scale:.1f} / "
+                                            f"{np.percentile(err, 90) * scale:.1f}")
+    return " | ".join(cells)
+
+
+def register(engine: str, options: dict, pair: Pair, scale: float | None = None):
+    """The production cold start: index the satellite image, register the UAV image at unknown
+    scale, or at `scale` (satellite px per UAV px) where it is given."""
+    from keyregion.geo import ReferenceMap
+    from keyregion.matchers import make_matcher
+    from keyregion.registration import IndexConfig, MapIndex, Registrar, RegistrarConfig
+
+    sat = rgb(pair.satellite)
+    ref_map = ReferenceMap.from_array(sat, Affine(pair.gsd_m or 0.5, 0, 0.0, 0, -(pair.gsd_m or 0.5), 0.0),
+                                      "EPSG:32637")
+    matcher = make_matcher(engine, **options)
+    start = time.perf_counter()
+    index = MapIndex.build(ref_map, matcher, IndexConfig(tile_px=512))
+    gsd = None if scale is None else scale * ref_map.gsd_m
+    reg = Registrar(index, matcher, RegistrarConfig(scale_pyramid=SCALES)).register(rgb(pair.uav), frame_gsd_m=gsd)
+    return reg, time.perf_counter() - start
+
+
+def loftr_note() -> str:
+    from keyregion.errors import InputError
+    from keyregion.matchers import make_matcher
+
+    try:
+        make_matcher("loftr")
+    except InputError as exc:
+        return f"LoFTR: not run ({exc})."
+    return "LoFTR: weights found but the pair evaluation has no prior to render a window from; not run."
+
+
+def satellite_pairs_section(work: Path, data: Path = DATA) -> list[str]:
+    """Markdown lines: per pair and engine, registered or not, inliers, error of the given correspondences."""
+    del work  # everything is read in place
+    import torch
+
+    torch.set_num_threads(1)
+    lines = ["## Real UAV → satellite pairs (`uav-satellite-pairs`)", "",
+             "Command: `python benchmarks/satellite_pairs.py`. Each UAV image is a frame registered by "
+             f"`Registrar` at a cold start (no position, heading or scale: scales {', '.join(map(str, SCALES))} "
+             "satellite px per UAV px tried) against its satellite image as the map; errors are those of the "
+             "provided correspondences through the returned homography: median / mean / p90, in satellite px "
+             "and (exampleOfData only, ~0.54 m/px from metaData) metres. Pair 2 has no correspondences: only "
+             "whether a homography passed the footprint checks. Rows marked *oracle* are told the scale of the "
+             "correspondences' own homography, to tell a failed scale search from failed matching. One torch "
+             "thread; seconds include indexing the satellite image.", "",
+             "| pair | engine | registered | inliers / matches | error px | error m | scale | rotation | s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for pair in pairs(data):
+        query = reference = None
+        runs = [(label, engine, options, None) for label, (engine, options) in ENGINES.items()]
+        if pair.query is not None:
+            query, reference = np.loadtxt(pair.query), np.loadtxt(pair.reference)
+            floor, mask = cv2.findHomography(query + 0.5, reference + 0.5, cv2.RANSAC, 5.0)
+            oracle = math.sqrt(abs(np.linalg.det(floor[:2, :2])))
+            lines.append(f"| {pair.name} | homography fitted to the correspondences (floor) | – | "
+                         f"{int(mask.sum())} / {len(query)} | {stats(errors_px(floor, query, reference), pair.gsd_m)} "
+                         f"| {oracle:.2f} | – | – |")
+            runs += [(f"{label}, scale given ({oracle:.2f}, oracle)", engine, options, oracle)
+                     for label, (engine, options) in ENGINES.items()]
+        for label, engine, options, scale in runs:
+            reg, seconds = register(engine, options, pair, scale)
+            verdict = "yes" if reg.ok else f"no: {reg.reason}"
+            if reg.ok and query is not None:
+                err = stats(errors_px(reg.homography, query, reference), pair.gsd_m)
+            else:
+                err = "– | –"
+            geometry = f"{reg.scale:.2f} | {reg.rotation_deg:.1f}°" if reg.ok else "– | –"
+            lines.append(f"| {pair.name} | {label} | {verdict} | {reg.inliers} / {reg.matches} | {err} | {geometry} "
+                         f"| {seconds:.1f} |")
+    return lines + ["", loftr_note(), ""]
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=DATA)
+    args = parser.parse_args()
+    print("\n".join(satellite_pairs_section(Path("."), args.data)))

@@ -1,0 +1,110 @@
+"""The real-data checks of `kr-eval real`: one named entry each in CHECKS, so adding a check is one line.
+
+A check names the folder it needs under the data root (`../shared/data/real` beside the
+repository, or $KEYREGION_DATA); a missing folder skips the check with a line saying so.
+Everything here is evaluation only: nothing is trained on these data sets.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .runner import REPO, Steps
+from .tables import Column, Table
+
+Section = list  # Tables and/or Markdown lines, in page order
+
+
+def default_data() -> Path:
+    return Path(os.environ.get("KEYREGION_DATA") or REPO.parent / "shared" / "data" / "real")
+
+
+@dataclass(frozen=True)
+class Check:
+    """A real-data check: its name, the data folder it reads, and what makes its part of the page."""
+
+    name: str
+    folder: str
+    run: Callable[[Path, Path], Section]  # (its data folder, a work folder of its own) → section
+
+
+def cats_vehicles(data: Path, work: Path) -> Section:
+    """Detection precision/recall/AP50 of the built-in CarNet on real nadir crops (never trained on)."""
+    from ..detection import SliceConfig, make_detection_model
+    from ..detection.sliced import detect_images
+    from ..evaluation import detection_scores, yolo_boxes
+
+    config = SliceConfig()
+    images = sorted((data / "images").glob("*.jpg"))
+    truth = {p.name: yolo_boxes(data / "labels" / f"{p.stem}.txt", 640, 640) for p in images}
+    s = detection_scores(detect_images(make_detection_model("builtin"), images, config, progress=False), truth,
+                         score_threshold=config.confidence)
+    return [Table("cats_vehicles", "Real imagery: detection on cats-vehicles",
+                  "kr-eval real OUT --only cats-vehicles",
+                  [Column("images"), Column("vehicles"), Column("AP50", ".3f"), Column("precision", ".3f"),
+                   Column("recall", ".3f"), Column("confidence")],
+                  [[s.images, s.true_positives + s.false_negatives, s.ap, s.precision, s.recall, config.confidence]],
+                  notes=["Nadir 640×640 crops, IoU 0.5, precision and recall at the default confidence; "
+                         "evaluation only (no licence to train on). Target (#3): AP50 ≥ 0.6."])]
+
+
+def uas_columbus(data: Path, work: Path) -> Section:
+    """Top-1 re-identification on the real uas-columbus tracks: gallery first frame, queries last frame."""
+    from .reid import columbus_table
+
+    rows = columbus_table(data)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    return [Table("uas_columbus_reid", "Real imagery: re-identification on uas-columbus",
+                  "kr-eval real OUT --only uas-columbus",
+                  [Column(k, ".1%") for k in keys], [[r.get(k) for k in keys] for r in rows],
+                  notes=["Queries as they are, turned 180° and turned by a seeded random angle; the Omni-Modeler "
+                         "is fitted on the sequence's own boxes, unannotated (identities are not used)."])]
+
+
+def external(module: str, function: str) -> Callable[[Path, Path], Section]:
+    """A check still written as `benchmarks/<module>.py: <function>(work) -> list[str]` in the repository."""
+
+    def run(data: Path, work: Path) -> Section:
+        path = REPO / "benchmarks" / f"{module}.py"
+        if not path.is_file():
+            return [f"(`{module}`: skipped, `benchmarks/{module}.py` is not in this install.)", ""]
+        spec = importlib.util.spec_from_file_location(f"keyregion_bench_{module}", path)
+        loaded = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(loaded)
+        return getattr(loaded, function)(work)
+
+    return run
+
+
+CHECKS = [
+    Check("cats-vehicles", "cats-vehicles", cats_vehicles),
+    Check("uas-columbus", "uas-columbus", uas_columbus),
+    Check("ilkeston", "ilkeston", external("ilkeston", "ilkeston_section")),
+    Check("uav-satellite-pairs", "uav-satellite-pairs", external("satellite_pairs", "satellite_pairs_section")),
+]
+
+
+def run_checks(data: Path, work: Path, names: list[str], steps: Steps,
+               checks: list[Check] = CHECKS) -> tuple[Section, dict[str, str]]:
+    """Every named check whose folder exists, in list order; returns the page parts and each check's status."""
+    parts: Section = []
+    status: dict[str, str] = {}
+    for check in checks:
+        if check.name not in names:
+            continue
+        folder = data / check.folder
+        if not folder.is_dir():
+            parts += [f"(`{check.name}`: skipped, no data folder `{folder}` on this machine.)", ""]
+            status[check.name] = "skipped: no data folder"
+            steps.echo(f"{check.name}: skipped, {folder} not found")
+            continue
+        with steps.step(f"{check.name}"):
+            work_dir = work / check.name
+            work_dir.mkdir(parents=True, exist_ok=True)
+            parts += check.run(folder, work_dir)
+        status[check.name] = "ran"
+    return parts, status

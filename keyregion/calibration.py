@@ -1,0 +1,433 @@
+"""Telemetry self-calibration: the camera attitude nobody logged, recovered from the photos.
+
+A consumer drone's photo log gives a good position (GNSS) and height, but the camera's
+attitude only roughly: a DJI Mini 2 writes gimbal angles of 0.00 while its camera looks up
+to 30° forward, and its true heading drifts ±13° from the airframe's `FlightYawDegree`.
+Projected as nadir cameras, one ground point lands ~65 m apart in photos of two opposite
+flight lines (ilkeston). Overlapping photos fix that: a point matched between two photos
+must project to one ground point from both. So
+
+1. pairs are chosen by the overlap of their nadir footprints (opposite-line pairs too);
+2. each pair is matched with our SIFT engine (rotation-invariant: a southbound photo is
+   turned 180° to a northbound one), ratio test, and a seeded RANSAC homography;
+3. with the GPS positions held fixed, the attitudes are refined by robust least squares on
+   the ground distance between the two projections of every inlier, with a weak prior
+   toward the logged heading and attitude, plus one global ground-height offset (the
+   take-off point is not the ground level; for a nadir camera this is the same unknown as
+   a focal-length scale, so only one of the two is fitted).
+
+Two attitude models are fitted — free heading, pitch and roll per frame, or a heading per
+frame with one mount tilt per flight line — each on one half of every pair's inliers and
+scored on the other half; the better one by that held-out figure is refitted on all. The
+result is plain data (`Calibration`), and `Calibration.apply` turns it into refined
+telemetry rows that `--georef telemetry` poses its cameras from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+
+from .camera import (
+    _BODY_FROM_NADIR_CAMERA,
+    Intrinsics,
+    Pose,
+    footprint,
+    image_to_ground,
+)
+from .errors import InputError
+from .flight import Flight, TelemetryRow
+from .matchers import Features, SiftConfig, SiftMatcher
+
+MODELS = ("frame", "line")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Knobs of the self-calibration, with why.
+
+    `min_overlap` 0.1: a forward tilt of 20° moves the real footprint ~40 m from the nadir
+    guess, so pairs are taken generously and the matcher decides. `ransac_m` 0.4: the RANSAC
+    threshold in ground metres (turned into pixels by the logged height), which keeps roofs
+    (a few metres of parallax between lines) out of the ground-plane inliers. The heading
+    prior of 15° is weak against hundreds of matches but keeps a frame with few matches
+    from spinning; pitch and roll have a still weaker 30° prior toward the log.
+    """
+
+    min_overlap: float = 0.1
+    max_features: int = 4000
+    ransac_m: float = 0.4
+    min_inliers: int = 30
+    max_matches_per_pair: int = 300
+    heading_sigma_deg: float = 15.0
+    attitude_sigma_deg: float = 30.0
+    max_angle_deg: float = 40.0
+    loss: str = "soft_l1"
+    f_scale_m: float = 1.0
+    models: tuple[str, ...] = MODELS
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.models) - set(MODELS))
+        if unknown or not self.models:
+            raise InputError(f"self-calibration models {unknown or '()'}: choose from {', '.join(MODELS)}")
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """Inlier pixel correspondences between frames `a` and `b` (telemetry row indices)."""
+
+    a: int
+    b: int
+    uv_a: np.ndarray
+    uv_b: np.ndarray
+
+    def subset(self, index: np.ndarray | slice) -> PairMatches:
+        return PairMatches(self.a, self.b, self.uv_a[index], self.uv_b[index])
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """Ground distance between the two projections of one matched point: median, p90 (m)."""
+
+    matches: int
+    median_m: float
+    p90_m: float
+
+    @classmethod
+    def of(cls, distances: np.ndarray) -> Consistency:
+        if len(distances) == 0:
+            return cls(0, math.nan, math.nan)
+        return cls(len(distances), float(np.median(distances)), float(np.percentile(distances, 90)))
+
+
+@dataclass(frozen=True)
+class Figures:
+    """Consistency on opposite-direction pairs (adjacent lines flown the other way) and within lines."""
+
+    opposite: Consistency
+    within: Consistency
+
+
+@dataclass(frozen=True)
+class FrameAttitude:
+    """One frame's refined camera attitude (degrees) and its own match disagreement (m)."""
+
+    frame: int
+    heading_deg: float
+    pitch_deg: float
+    roll_deg: float
+    pairs: int
+    matches: int
+    before_median_m: float
+    after_median_m: float
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What self-calibration found: per-frame attitudes, the ground offset and the figures.
+
+    `ground_offset_m` is how far the ground lies above the height reference of `alt_m`
+    (for a nadir camera the same as a focal scale of `focal_scale`); its 1-sigma from the
+    fit's covariance says whether it was determined at all.
+    """
+
+    model: str
+    frames: tuple[FrameAttitude, ...]
+    ground_offset_m: float
+    ground_offset_sigma_m: float
+    focal_scale: float
+    pairs: int
+    opposite_pairs: int
+    matches: int
+    before: Figures
+    after: Figures
+    held_out: dict[str, Figures]
+
+    def apply(self, row: TelemetryRow) -> TelemetryRow:
+        """A telemetry row with its refined attitude and height (a frame not calibrated as logged)."""
+        f = next((f for f in self.frames if f.frame == row.frame), None)
+        if f is None or row.alt_m is None:
+            return row
+        return replace(row, heading_deg=f.heading_deg, pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
+                       alt_m=row.alt_m - self.ground_offset_m)
+
+    def summary(self) -> dict:
+        """JSON-ready figures for kr-map's summary."""
+        def fig(f: Figures) -> dict:
+            return {k: {key: round(v, 2) for key, v in c.items()} for k, c in asdict(f).items()}
+        return {"model": self.model, "pairs": self.pairs, "opposite_pairs": self.opposite_pairs,
+                "matches": self.matches, "frames": len(self.frames),
+                "ground_offset_m": round(self.ground_offset_m, 2),
+                "ground_offset_sigma_m": round(self.ground_offset_sigma_m, 3),
+                "focal_scale": round(self.focal_scale, 3), "before": fig(self.before), "after": fig(self.after),
+                "held_out": {k: fig(v) for k, v in self.held_out.items()}}
+
+
+# -- geometry (pure functions) ------------------------------------------------------------------
+
+def flight_lines(headings_deg: Sequence[float]) -> np.ndarray:
+    """A line number per frame: a new line starts where the heading turns by more than 90°."""
+    lines = np.zeros(len(headings_deg), int)
+    for i in range(1, len(headings_deg)):
+        turn = abs((headings_deg[i] - headings_deg[i - 1] + 180.0) % 360.0 - 180.0)
+        lines[i] = lines[i - 1] + (turn > 90.0)
+    return lines
+
+
+def is_opposite(heading_a: float, heading_b: float) -> bool:
+    """Flown the other way: headings more than 90° apart."""
+    return abs((heading_a - heading_b + 180.0) % 360.0 - 180.0) > 90.0
+
+
+def footprint_overlap(camera: Intrinsics, a: Pose, b: Pose) -> float:
+    """Share of the smaller of two ground footprints that the other one covers."""
+    pa, pb = (footprint(camera, p).astype(np.float32) for p in (a, b))
+    inter, _ = cv2.intersectConvexConvex(pa, pb)
+    return float(inter) / min(cv2.contourArea(pa), cv2.contourArea(pb))
+
+
+def overlapping_pairs(camera: Intrinsics, poses: Sequence[Pose], min_overlap: float) -> list[tuple[int, int]]:
+    """Every pair (i < j) whose footprints overlap by at least `min_overlap`."""
+    return [(i, j) for i in range(len(poses)) for j in range(i + 1, len(poses))
+            if footprint_overlap(camera, poses[i], poses[j]) >= min_overlap]
+
+
+def match_distances(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence[PairMatches]) -> list[np.ndarray]:
+    """Per pair, the ground distance between the two projections of each match."""
+    return [np.linalg.norm(image_to_ground(camera, poses[m.a], m.uv_a) - image_to_ground(camera, poses[m.b], m.uv_b),
+                           axis=1) for m in matches]
+
+
+def figures(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence[PairMatches]) -> Figures:
+    """The consistency figures of `poses`, split by opposite / same-direction pairs."""
+    dist = match_distances(camera, poses, matches)
+    opposite = [is_opposite(poses[m.a].heading_deg, poses[m.b].heading_deg) for m in matches]
+    pick = lambda want: np.concatenate([d for d, o in zip(dist, opposite) if o == want] or [np.zeros(0)])
+    return Figures(Consistency.of(pick(True)), Consistency.of(pick(False)))
+
+
+# -- the fit ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each unknown sits in the parameter vector of one attitude model."""
+
+    model: str
+    n_frames: int
+    lines: np.ndarray
+
+    @property
+    def size(self) -> int:
+        per_frame = 3 if self.model == "frame" else 1
+        extra = 0 if self.model == "frame" else int(self.lines.max()) + 1
+        return per_frame * self.n_frames + extra + 1
+
+    def columns(self, frame: int) -> list[int]:
+        """The parameters frame `frame`'s pose depends on (the ground offset is the last)."""
+        f = self.n_frames
+        own = [frame, f + frame, 2 * f + frame] if self.model == "frame" else [frame, f + int(self.lines[frame])]
+        return [*own, self.size - 1]
+
+    def poses(self, x: np.ndarray, logged: Sequence[Pose]) -> list[Pose]:
+        """The poses of parameter vector x: angle offsets from the log, height less the ground offset."""
+        f, dz = self.n_frames, x[-1]
+        out = []
+        for k, p in enumerate(logged):
+            if self.model == "frame":
+                dh, dp, dr = x[k], x[f + k], x[2 * f + k]
+            else:
+                dh, dp, dr = x[k], x[f + int(self.lines[k])], 0.0
+            out.append(replace(p, heading_deg=p.heading_deg + dh, pitch_deg=p.pitch_deg + dp,
+                               roll_deg=p.roll_deg + dr, height_m=p.height_m - dz))
+        return out
+
+    def prior_sigmas(self, config: CalibrationConfig) -> np.ndarray:
+        """1-sigma of each angle's prior toward the log (the ground offset has none)."""
+        f = self.n_frames
+        sig = np.full(self.size - 1, config.attitude_sigma_deg)
+        sig[:f] = config.heading_sigma_deg
+        return sig
+
+
+def _observations(matches: Sequence[PairMatches]) -> tuple[np.ndarray, np.ndarray, int]:
+    """All match points, side a then side b: frame per point, pixels, and the match count."""
+    frames = np.concatenate([np.full(len(m.uv_a), m.a) for m in matches] + [np.full(len(m.uv_b), m.b) for m in matches])
+    uv = np.concatenate([m.uv_a for m in matches] + [m.uv_b for m in matches]).reshape(-1, 2)
+    return frames.astype(int), uv, len(uv) // 2
+
+
+def fit_attitudes(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray, matches: Sequence[PairMatches],
+                  model: str, config: CalibrationConfig = CalibrationConfig()) -> tuple[list[Pose], float, float]:
+    """Refined poses, the ground offset (m) and its 1-sigma, with positions held fixed.
+
+    Residuals: the east/north disagreement of each match's two projections (metres, robust
+    loss), then each angle's offset from the log over its prior sigma.
+    """
+    layout = _Layout(model, len(logged), np.asarray(lines, int))
+    frames, uv, n = _observations(matches)
+    groups = [(f, np.flatnonzero(frames == f)) for f in np.unique(frames)]
+    sigmas = layout.prior_sigmas(config)
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        poses = layout.poses(x, logged)
+        ground = np.empty_like(uv)
+        for f, idx in groups:
+            ground[idx] = image_to_ground(camera, poses[f], uv[idx])
+        return np.concatenate([(ground[:n] - ground[n:]).ravel(), x[:-1] / sigmas])
+
+    sparsity = lil_matrix((2 * n + layout.size - 1, layout.size), dtype=int)
+    for row, (fa, fb) in enumerate(zip(frames[:n], frames[n:])):
+        cols = sorted(set(layout.columns(fa)) | set(layout.columns(fb)))
+        sparsity[2 * row, cols] = 1
+        sparsity[2 * row + 1, cols] = 1
+    for k in range(layout.size - 1):
+        sparsity[2 * n + k, k] = 1
+    bound = np.full(layout.size, config.max_angle_deg)
+    bound[-1] = 0.5 * min(p.height_m for p in logged)
+    fit = least_squares(residuals, np.zeros(layout.size), jac_sparsity=sparsity, bounds=(-bound, bound),
+                        loss=config.loss, f_scale=config.f_scale_m, x_scale=1.0, method="trf")
+    jac = fit.jac.toarray() if hasattr(fit.jac, "toarray") else fit.jac
+    cov = np.linalg.pinv(jac.T @ jac) * (2 * fit.cost / max(len(fit.fun) - layout.size, 1))
+    return layout.poses(fit.x, logged), float(fit.x[-1]), float(math.sqrt(max(cov[-1, -1], 0.0)))
+
+
+def _halves(matches: Sequence[PairMatches]) -> tuple[list[PairMatches], list[PairMatches]]:
+    """Every pair's inliers split alternately: one half to fit, the other to score."""
+    return [m.subset(slice(0, None, 2)) for m in matches], [m.subset(slice(1, None, 2)) for m in matches]
+
+
+def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: Sequence[Pose],
+                      matches: Sequence[PairMatches], config: CalibrationConfig = CalibrationConfig()) -> Calibration:
+    """Self-calibration from given matches: pick the model by the held-out figure, refit on all.
+
+    `rows[k]` and `logged[k]` are frame k's telemetry and its logged pose; a match's `a`
+    and `b` index them.
+    """
+    if not matches:
+        raise InputError("self-calibration needs at least one pair of overlapping, matched frames")
+    lines = flight_lines([p.heading_deg for p in logged])
+    fit_half, test_half = _halves(matches)
+    held_out = {model: figures(camera, fit_attitudes(camera, logged, lines, fit_half, model, config)[0], test_half)
+                for model in config.models}
+    score = lambda f: f.opposite.median_m if f.opposite.matches else f.within.median_m
+    model = min(config.models, key=lambda m: score(held_out[m]))
+    poses, offset, sigma = fit_attitudes(camera, logged, lines, matches, model, config)
+    before_d, after_d = match_distances(camera, logged, matches), match_distances(camera, poses, matches)
+    frames = []
+    for k, p in enumerate(poses):
+        mine = [i for i, m in enumerate(matches) if k in (m.a, m.b)]
+        if not mine:
+            continue
+        med = lambda d, mine=mine: float(np.median(np.concatenate([d[i] for i in mine])))
+        frames.append(FrameAttitude(rows[k].frame, float(p.heading_deg), float(p.pitch_deg), float(p.roll_deg), len(mine),
+                                    sum(len(matches[i].uv_a) for i in mine), med(before_d), med(after_d)))
+    alt = float(np.median([p.height_m for p in logged]))
+    return Calibration(model, tuple(frames), offset, sigma, (alt - offset) / alt, len(matches),
+                       sum(is_opposite(logged[m.a].heading_deg, logged[m.b].heading_deg) for m in matches),
+                       sum(len(m.uv_a) for m in matches), figures(camera, logged, matches),
+                       figures(camera, poses, matches), held_out)
+
+
+# -- images → matches ---------------------------------------------------------------------------
+
+def match_pair(matcher: SiftMatcher, fa: Features, fb: Features, a: int, b: int, ransac_px: float,
+               config: CalibrationConfig) -> PairMatches | None:
+    """Ratio-test matches between two frames' features, kept when a seeded RANSAC homography
+    finds `min_inliers` (the strongest `max_matches_per_pair` inliers, in a fixed order)."""
+    idx = matcher.match(fa, fb)
+    if len(idx) < config.min_inliers:
+        return None
+    src, dst = fa.keypoints[idx[:, 0]], fb.keypoints[idx[:, 1]]
+    cv2.setRNGSeed(config.seed)
+    hom, mask = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000)
+    if hom is None or int(mask.sum()) < config.min_inliers:
+        return None
+    keep = np.flatnonzero(mask.ravel())
+    strength = np.minimum(fa.scores[idx[keep, 0]], fb.scores[idx[keep, 1]])
+    keep = np.sort(keep[np.argsort(-strength, kind="stable")[:config.max_matches_per_pair]])
+    return PairMatches(a, b, src[keep].astype(float), dst[keep].astype(float))
+
+
+def match_frames(flight: Flight, rows: Sequence[TelemetryRow], pairs: Sequence[tuple[int, int]],
+                 config: CalibrationConfig = CalibrationConfig()) -> list[PairMatches]:
+    """Match the given pairs of frames (`rows[k]` is frame k of a pair); the RANSAC threshold
+    is `ransac_m` at the lower of the two logged heights."""
+    matcher = SiftMatcher(SiftConfig(nfeatures=config.max_features, seed=config.seed))
+    needed = sorted({k for pair in pairs for k in pair})
+    features = {k: matcher.extract(flight.read_frame(rows[k].frame)) for k in needed}
+    px = lambda a, b: max(config.ransac_m * flight.camera.fx / min(rows[a].alt_m, rows[b].alt_m), 1.0)
+    found = (match_pair(matcher, features[a], features[b], a, b, px(a, b), config) for a, b in pairs)
+    return [m for m in found if m is not None]
+
+
+def find_matches(flight: Flight, rows: Sequence[TelemetryRow], poses: Sequence[Pose],
+                 config: CalibrationConfig = CalibrationConfig()) -> list[PairMatches]:
+    """Match every pair of frames whose logged footprints overlap (`rows[k]` is the frame of `poses[k]`)."""
+    return match_frames(flight, rows, overlapping_pairs(flight.camera, poses, config.min_overlap), config)
+
+
+def self_calibrate(flight: Flight, rows: Sequence[TelemetryRow], poses: Sequence[Pose],
+                   config: CalibrationConfig = CalibrationConfig()) -> Calibration | None:
+    """Self-calibrate the logged poses of a flight's frames `rows` from their overlaps (None: no pair matched)."""
+    matches = find_matches(flight, rows, poses, config)
+    return calibrate_matches(flight.camera, rows, poses, matches, config) if matches else None
+
+
+# -- GPS-denied: the camera's tilt from the ground plane alone ----------------------------------
+
+def ground_normal_in_camera(camera: Intrinsics, m: PairMatches) -> np.ndarray | None:
+    """The ground's up direction in camera `a`'s axes, from the plane homography of a pair.
+
+    H = K (R - t nᵀ/d) K⁻¹ holds the plane normal n; of OpenCV's decompositions the ones
+    with every point in front of the camera are kept, and of those the one nearest a
+    camera looking down (the other is tied to the translation). Needs no position at all.
+    """
+    hom, _ = cv2.findHomography(m.uv_a, m.uv_b, 0)
+    if hom is None:
+        return None
+    _, _, _, normals = cv2.decomposeHomographyMat(hom, camera.K)
+    rays = np.column_stack([m.uv_a, np.ones(len(m.uv_a))]) @ np.linalg.inv(camera.K).T
+    front = [n.ravel() for n in normals if np.all(rays @ n.ravel() > 0)]
+    if not front:
+        return None
+    n = max(front, key=lambda n: n[2] / np.linalg.norm(n))
+    return -n / np.linalg.norm(n)  # n points away from the camera, toward the ground
+
+
+def level_from_up(up_camera: np.ndarray) -> tuple[float, float]:
+    """(pitch, roll) in degrees of the Pose whose camera sees the ground's up as `up_camera`
+    (tilt 0): up in the body is (sin p, -cos p sin r, -cos p cos r)."""
+    up_body = _BODY_FROM_NADIR_CAMERA @ up_camera
+    pitch = math.degrees(math.asin(float(np.clip(up_body[0], -1.0, 1.0))))
+    return pitch, math.degrees(math.atan2(-up_body[1], -up_body[2]))
+
+
+def level_from_overlaps(camera: Intrinsics, matches: Sequence[PairMatches]) -> dict[int, tuple[float, float]]:
+    """Each matched frame's (pitch, roll) relative to the ground: the median over its pairs, each
+    pair seen from both ends. For a GPS-denied flight whose camera attitude was not logged."""
+    found: dict[int, list[tuple[float, float]]] = {}
+    for m in matches:
+        for k, pair in ((m.a, m), (m.b, PairMatches(m.b, m.a, m.uv_b, m.uv_a))):
+            up = ground_normal_in_camera(camera, pair)
+            if up is not None:
+                found.setdefault(k, []).append(level_from_up(up))
+    return {k: (float(np.median([p for p, _ in v])), float(np.median([r for _, r in v]))) for k, v in found.items()}
+
+
+def levelled_rows(flight: Flight, config: CalibrationConfig = CalibrationConfig()) -> tuple[TelemetryRow, ...]:
+    """The flight's telemetry with pitch and roll measured from the ground plane seen by each frame
+    and its next two of the same direction (`level_from_overlaps`); lat/lon are not used."""
+    rows = list(flight.telemetry)
+    pairs = [(k, k + d) for d in (1, 2) for k in range(len(rows) - d)
+             if None not in (rows[k].heading_deg, rows[k + d].heading_deg, rows[k].alt_m, rows[k + d].alt_m)
+             and not is_opposite(rows[k].heading_deg, rows[k + d].heading_deg)]
+    level = level_from_overlaps(flight.camera, match_frames(flight, rows, pairs, config))
+    return tuple(replace(r, pitch_deg=level[k][0], roll_deg=level[k][1]) if k in level else r
+                 for k, r in enumerate(rows))

@@ -1,0 +1,168 @@
+"""Telemetry self-calibration: an unlogged forward tilt and heading error recovered from
+matches between overlapping frames, with the GPS positions held fixed."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from keyregion.calibration import (
+    CalibrationConfig,
+    PairMatches,
+    calibrate_matches,
+    flight_lines,
+    footprint_overlap,
+    level_from_overlaps,
+    overlapping_pairs,
+)
+from keyregion.camera import Intrinsics, Pose, ground_to_image, image_to_ground
+from keyregion.flight import (
+    TELEMETRY_COLUMNS,
+    Flight,
+    TelemetryRow,
+    frame_name,
+    write_metadata,
+    write_rows,
+)
+from keyregion.geo import LocalFrame
+from keyregion.georeference import Georeferencer, flight_georeferencer
+
+CAMERA = Intrinsics.from_fov(800, 450, 70.0)
+ORIGIN = LocalFrame(52.95, -1.327)
+ILKESTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ilkeston"
+
+
+def _truth_and_log() -> tuple[list[Pose], list[Pose]]:
+    """Two adjacent lines flown opposite ways at 100 m logged height (the ground really 8 m
+    higher); the camera looks forward by 12° on the northbound line and 4° on the southbound
+    one, and its heading is off the log by up to 8°."""
+    rng = np.random.default_rng(0)
+    north = [(0.0, n, 0.0, 12.0) for n in (0.0, 25.0, 50.0, 75.0)]
+    south = [(45.0, n, 180.0, 4.0) for n in (100.0, 75.0, 50.0, 25.0)]
+    truth, log = [], []
+    for e, n, heading, tilt in north + south:
+        err = rng.uniform(-8.0, 8.0)
+        truth.append(Pose(e, n, 92.0, heading + err, rng.uniform(-2.0, 2.0), tilt))
+        log.append(Pose(e, n, 100.0, heading))
+    return truth, log
+
+
+def _matches(truth: list[Pose], log: list[Pose], seed: int = 1) -> list[PairMatches]:
+    """Ground points seen by both true cameras of each overlapping pair, at their true pixels
+    plus 0.3 px of noise."""
+    rng = np.random.default_rng(seed)
+    ground = rng.uniform([-80.0, -80.0], [130.0, 180.0], (6000, 2))
+    out = []
+    for a, b in overlapping_pairs(CAMERA, log, 0.1):
+        uv = [ground_to_image(CAMERA, truth[k], ground) for k in (a, b)]
+        inside = np.all([(p[:, 0] > 0) & (p[:, 0] < CAMERA.width) & (p[:, 1] > 0) & (p[:, 1] < CAMERA.height)
+                         for p in uv], axis=0)
+        if inside.sum() >= 30:
+            noisy = [p[inside][:200] + rng.normal(0.0, 0.3, p[inside][:200].shape) for p in uv]
+            out.append(PairMatches(a, b, *noisy))
+    return out
+
+
+def _rows(log: list[Pose]) -> list[TelemetryRow]:
+    return [TelemetryRow(k, float(k), *ORIGIN.to_latlon(p.e, p.n), p.height_m, p.heading_deg, 0.0, 0.0)
+            for k, p in enumerate(log)]
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    truth, log = _truth_and_log()
+    matches = _matches(truth, log)
+    return truth, log, matches, calibrate_matches(CAMERA, _rows(log), log, matches)
+
+
+def test_flight_lines_split_where_the_heading_turns_round():
+    assert flight_lines([176.0, 179.0, -0.2, 172.0, 178.0, 0.1, 359.0]).tolist() == [0, 0, 1, 2, 2, 3, 3]
+
+
+def test_footprints_overlap_by_their_shared_share():
+    a = Pose(0.0, 0.0, 100.0, 0.0)
+    assert footprint_overlap(CAMERA, a, a) == pytest.approx(1.0)
+    assert footprint_overlap(CAMERA, a, replace(a, e=1000.0)) == 0.0
+
+
+def test_self_calibration_brings_the_two_projections_of_a_point_together(synthetic):
+    _, _, matches, cal = synthetic
+    assert cal.opposite_pairs > 0 and cal.pairs == len(matches)
+    assert cal.before.opposite.median_m > 10.0
+    assert cal.after.opposite.median_m < cal.before.opposite.median_m / 50
+    assert cal.after.opposite.p90_m < 0.5 and cal.after.within.median_m < 0.3
+    assert all(f.opposite.median_m < 0.5 for f in [cal.held_out[cal.model]])
+
+
+def test_self_calibration_recovers_the_unlogged_tilt_heading_and_ground_height(synthetic):
+    truth, _, _, cal = synthetic
+    assert cal.ground_offset_m == pytest.approx(8.0, abs=0.5) and cal.ground_offset_sigma_m < 0.5
+    assert cal.focal_scale == pytest.approx(0.92, abs=0.01)
+    for f in cal.frames:
+        t = truth[f.frame]
+        assert f.pitch_deg == pytest.approx(t.pitch_deg, abs=1.5)
+        assert (f.heading_deg - t.heading_deg + 180) % 360 - 180 == pytest.approx(0.0, abs=1.0)
+
+
+def test_self_calibration_is_deterministic(synthetic):
+    _, log, matches, cal = synthetic
+    again = calibrate_matches(CAMERA, _rows(log), log, matches)
+    assert again.summary() == cal.summary() and again.frames == cal.frames
+
+
+def test_the_tilt_is_measured_without_gps_from_the_ground_plane_homographies(synthetic):
+    truth, _, matches, _ = synthetic
+    level = level_from_overlaps(CAMERA, matches)
+    assert len(level) == len(truth)
+    for k, (pitch, roll) in level.items():
+        assert pitch == pytest.approx(truth[k].pitch_deg, abs=1.0)
+        assert roll == pytest.approx(truth[k].roll_deg, abs=1.0)
+
+
+def test_the_line_model_is_fitted_alone_when_asked(synthetic):
+    _, log, matches, _ = synthetic
+    cal = calibrate_matches(CAMERA, _rows(log), log, matches, CalibrationConfig(models=("line",)))
+    assert cal.model == "line" and set(cal.held_out) == {"line"}
+    assert all(f.roll_deg == 0.0 for f in cal.frames)  # the line model keeps the logged roll
+
+
+def test_a_calibrated_georeferencer_projects_with_the_refined_pose(synthetic):
+    truth, log, _, cal = synthetic
+    rows = _rows(log)
+    georef = Georeferencer("telemetry", CAMERA, ORIGIN, calibration=cal)(rows[2])
+    refined = cal.apply(rows[2])
+    assert refined.alt_m == pytest.approx(100.0 - cal.ground_offset_m)
+    e, n = ORIGIN.to_enu(rows[2].lat, rows[2].lon)
+    pose = Pose(float(e), float(n), refined.alt_m, refined.heading_deg, refined.roll_deg, refined.pitch_deg)
+    uv = np.array([[100.0, 50.0], [700.0, 400.0]])
+    assert georef.project(uv) == pytest.approx(image_to_ground(CAMERA, pose, uv), abs=1e-6)
+    true_ground = image_to_ground(CAMERA, truth[2], uv)
+    assert np.linalg.norm(georef.project(uv) - true_ground, axis=1).max() < 1.0
+
+
+@pytest.mark.skipif(not (ILKESTON / "metadata.csv").is_file(), reason="ilkeston photos not present")
+def test_ilkeston_photos_at_800_px_agree_to_a_metre_after_self_calibration(tmp_path):
+    """The real DJI Mini 2 photos: nadir poses from GPS, rel_alt and flight_yaw put one ground
+    point tens of metres apart between opposite lines; self-calibration brings it under 1 m."""
+    rows = sorted(csv.DictReader((ILKESTON / "metadata.csv").open()), key=lambda r: r["file"])
+    (tmp_path / "frames").mkdir()
+    tel = []
+    for k, r in enumerate(rows):
+        image = cv2.imread(str(ILKESTON / "images" / r["file"]))
+        cv2.imwrite(str(tmp_path / "frames" / frame_name(k)), cv2.resize(image, (800, 450), interpolation=cv2.INTER_AREA))
+        tel.append(TelemetryRow(k, float(k), float(r["lat"]), float(r["lon"]), float(r["rel_alt"]),
+                                float(r["flight_yaw"]), 0.0, 0.0))
+    write_rows(tmp_path / "telemetry.csv", tel, TELEMETRY_COLUMNS)
+    write_metadata(tmp_path, Intrinsics(800, 450, 554.0, 554.0, 400.0, 225.0), 0.2, "ilkeston", "")
+    cal = flight_georeferencer("telemetry", Flight.open(tmp_path), calibrate=CalibrationConfig()).calibration
+    assert cal is not None and cal.opposite_pairs >= 10
+    assert cal.before.opposite.median_m > 20.0
+    held = cal.held_out[cal.model].opposite
+    assert held.median_m <= 1.0 and held.p90_m <= 2.0
+    line4 = [f.pitch_deg for f in cal.frames if f.frame >= 12]  # the northbound line looks ~17° forward
+    assert np.median(line4) == pytest.approx(17.0, abs=3.0)
