@@ -111,6 +111,7 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
 
     from keyregion.flight import Flight
     from keyregion.geo import ReferenceMap
+    from keyregion.matchers import MATCHERS
 
     torch.set_num_threads(1)  # on shared cores one thread was steadier and faster than two
     work.mkdir(parents=True, exist_ok=True)
@@ -130,7 +131,6 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
              "`world/map_same_day.tif` (the flight-day scene with its cars at the map's 0.15 m/px); other-day: "
              "`world/map.tif`. Registration time is the per-frame median.", "",
              "| engine, map | frames | lock rate | mean error | register | frames/s |", "|---|---|---|---|---|---|"]
-    flips = {"sift": {"clahe": False}, "xfeat": {"clahe": True}}
     cold_rows, size_rows = [], []
     for engine in ENGINES:
         indexes = {name: index_for(ref_map, engine, work / f"{engine}_{name}.npz") for name, ref_map in maps.items()}
@@ -140,9 +140,11 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
         if quick and engine != "sift":
             continue  # XFeat's cold start alone takes minutes a frame: measured without --quick
         if not quick:
-            flipped = index_for(other, engine, work / f"{engine}_other-day_flip.npz", **flips[engine])
-            lines.append(_row(f"{engine}, other-day, CLAHE {'off' if flips[engine]['clahe'] is False else 'on'} "
-                              "(not the default)", track(part, other, flipped)))
+            clahe = not MATCHERS[engine].default_preprocess.clahe
+            flipped = index_for(other, engine, work / f"{engine}_other-day_clahe_{'on' if clahe else 'off'}.npz",
+                                clahe=clahe)
+            lines.append(_row(f"{engine}, other-day, CLAHE {'on' if clahe else 'off'} (not the default)",
+                              track(part, other, flipped)))
         good, wrong, seconds = cold_starts(flight, other, index, cold_frames)
         cold_rows.append(f"| {engine} | {len(cold_frames)} | {good / len(cold_frames):.2f} | {wrong} | {seconds:.1f} s |")
         large = track(part, big, index_for(big, engine, work / f"{engine}_4x.npz"))

@@ -4,11 +4,13 @@ or by keypoints against a reference map; a filtered track out as CSV, GeoJSON, G
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from pathlib import Path
 
 import click
 
+from keyregion.calibration import levelled_rows
 from keyregion.dictionary import IdentityDictionary
 from keyregion.errors import InputError
 from keyregion.filtering import FilterConfig
@@ -72,6 +74,9 @@ def keypoint_localizer(engine, flight, ref_map, index_path, frame, quiet, weight
 @click.option("--k", default=_defaults.k, show_default=True, help="Nearest neighbours that vote for an identity.")
 @click.option("--prob-threshold", default=_defaults.prob_threshold, show_default=True,
               help="Share of the k neighbours that must agree for a match.")
+@click.option("--level-from-overlaps", is_flag=True,
+              help="Measure each frame's camera pitch/roll from its overlap with the next frames (for cameras "
+                   "whose attitude is not logged, e.g. DJI photos with gimbal 0.00); uses no GPS.")
 @click.option("--init", "init_latlon", callback=_latlon, help="Rough start position LAT,LON (else a global search).")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
@@ -87,13 +92,15 @@ def keypoint_localizer(engine, flight, ref_map, index_path, frame, quiet, weight
 @quiet_option
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k, prob_threshold,
-           init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector, detections, model_path, config_path, classes, confidence, slice_size,
+           level_from_overlaps, init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector, detections, model_path, config_path, classes, confidence, slice_size,
            overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, overwrite, quiet,
            as_json) -> None:
     output = output or Path(f"{Path(flight_path).name}_track.csv")
     if output.exists() and not overwrite:
         raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
     flight = Flight.open(flight_path)
+    if level_from_overlaps:
+        flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
     truth = read_truth(truth_path) if truth_path else None
     ref_map = ReferenceMap.open(map_path) if map_path else None
     if mode == "key-region":
@@ -102,12 +109,14 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
         dictionary = IdentityDictionary.load(dictionary_path)
         localizer = KeyRegionLocalizer(dictionary, flight.camera,
                                        LocateConfig(k=k, prob_threshold=prob_threshold), backbone_weights)
+        warnings = localizer.warnings
         source = detection_source(flight, detector, detections, model_path, config_path, classes, confidence,
                                   slice_size, overlap, standard_pred, postprocess, match_metric, match_threshold)
         if fallback:
             localizer = FallbackLocalizer(localizer, keypoint_localizer(fallback, flight, ref_map, index_path,
                                                                         localizer.frame, quiet, weights_path))
     else:
+        warnings = []
         localizer, source = keypoint_localizer(mode, flight, ref_map, index_path, None, quiet, weights_path), None
         if mode in PAIR_MATCHERS and init_latlon is None:
             raise click.UsageError(f"--mode {mode}: {COLD_START_HELP}")
@@ -142,7 +151,8 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
         paths["errors_png"] = plot_errors(output.with_name(output.stem + "_errors.png"), points)
     summary = {**track_summary(points), "mode": mode, "seconds": round(seconds, 2),
                "fps": round(len(points) / seconds, 3) if seconds else 0.0,
-               "stage_seconds": stage_seconds([r.fix for r in results]), **{k: str(v) for k, v in paths.items()}}
+               "stage_seconds": stage_seconds([r.fix for r in results]), **{k: str(v) for k, v in paths.items()},
+               "warnings": warnings}
     lines = [f"{summary['locked_frames']}/{summary['frames']} frames locked ({summary['lock_rate']:.0%}) "
              f"at {summary['fps']} frames/s → {output}"]
     if "mean_error_m" in summary:

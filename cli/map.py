@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
@@ -72,7 +73,9 @@ def map_command(flight_path, output, map_path, georef, self_calibrate, index_pat
         config = MappingConfig(**{**config.__dict__, "encoder": {**config.encoder,
                                                                  "backbone_weights": str(backbone_weights)}})
     calibrate = CalibrationConfig() if self_calibrate and georef == "telemetry" else None
+    start = time.perf_counter()
     georef = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet, calibrate=calibrate)
+    calibration_s = time.perf_counter() - start if calibrate is not None else 0.0
     result = map_flight(flight, georef, source, config, encoder, progress=not quiet)
     result.dictionary.save(output, overwrite=overwrite)
     png = png or output.with_name(output.stem + "_identities.png")
@@ -81,7 +84,9 @@ def map_command(flight_path, output, map_path, georef, self_calibrate, index_pat
     lines = []
     if calibrate is not None:
         calibration = georef.calibration
-        summary["self_calibration"] = calibration.summary() if calibration else {"pairs": 0}
+        summary["self_calibration"] = {**(calibration.summary() if calibration else {"pairs": 0}),
+                                       "seconds": round(calibration_s, 2)}
+        summary["seconds"] = round(summary["seconds"] + calibration_s, 2)  # the whole job, calibration included
         lines.append(calibration_line(calibration))
     report(summary, as_json, [*lines,
         f"{summary['registered_frames']}/{summary['frames']} frames georeferenced ({georef.method}), "

@@ -251,3 +251,23 @@ def test_kr_locate_refuses_the_truth_of_another_flight(kr_mapped, locate_flight_
     code, _, err = run(kr_locate, locate_args(locate_flight_folder, kr_mapped[2], tmp_path / "t.csv", "--truth", truth))
     assert code == 2 and "no frame of it matches" in one_line(err), err
     assert not (tmp_path / "t.csv").exists()
+
+
+def test_kr_locate_levels_an_unlogged_camera_tilt_from_the_frames_own_overlaps(kr_mapped, pipeline_world, tmp_path):
+    from dataclasses import replace
+
+    from keyregion.sim.fly import simulate_flight
+    from keyregion.sim.world import load_world
+
+    from .conftest import LOCATE_FLIGHT, labels_as_detections
+
+    tilted = tmp_path / "tilted"
+    simulate_flight(load_world(pipeline_world), replace(LOCATE_FLIGHT, camera_tilt_deg=15.0), tilted, progress=False)
+    labels_as_detections(tilted)
+    errors = {}
+    for extra in ((), ("--level-from-overlaps",)):
+        code, out, err = run(kr_locate, locate_args(tilted, kr_mapped[2], tmp_path / f"t{len(extra)}.csv",
+                                                    "--truth", tilted / "truth.csv", "--json", *extra))
+        assert code == 0, err
+        errors[extra] = summary_of(out)["median_error_m"]
+    assert errors[("--level-from-overlaps",)] < errors[()] / 2  # 15° at 35 m: ~12 m → ~3 m when measured

@@ -32,7 +32,9 @@ def matcher():
         pytest.skip(f"no XFeat weights: {xfeat_module.INSTALL_HINT}")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # on shared cores one thread was up to 10x faster than two
-    yield make_matcher("xfeat")
+    # RGB as it is: the sub-pixel precision pinned here is the network's on this texture; the
+    # CLAHE default was chosen on simulated flights (benchmarks/keypoint_modes.py)
+    yield make_matcher("xfeat", clahe=False)
     torch.set_num_threads(threads)
 
 
@@ -151,3 +153,12 @@ def test_a_tracked_frame_is_described_only_at_the_turn_nearest_its_last_heading(
     assert tracked.frame_features <= matcher.config.top_k < cold.frame_features
     assert _corner_error(tracked, hom) < 1.5
     assert registrar._turns(tracked) == (90,) and registrar._turns((250.0, 270.0)) == (0, 90, 180, 270)
+
+
+def test_the_default_xfeat_sees_clahe_grey_and_still_registers_a_turned_frame(matcher, texture):
+    default = make_matcher("xfeat")
+    assert default.preprocess.clahe and default.fingerprint() != matcher.fingerprint()
+    hom = _true_homography((250.0, 270.0), angle_deg=100.0, scale=0.9)
+    reg = Registrar(MapIndex.build(_map(texture), default, INDEX)).register(_warp(texture, hom), None, 0.9 * MAP_GSD)
+    assert reg.ok, reg.reason
+    assert _corner_error(reg, hom) < 3.0

@@ -239,6 +239,9 @@ def robustness_section(work: Path) -> list[str]:
         folder = work / f"case{number}"
         simulate_flight(world, config, folder, progress=False)
         lines.append(_row(name, locate(folder, mapped)))
+    lines.append(_row("15° forward camera tilt, not logged, with `--level-from-overlaps`",
+                      locate(work / f"case{list(cases).index('15° forward camera tilt, not logged')}", mapped,
+                             "--level-from-overlaps")))
     lines.append(_row("200 ft, with `--fallback sift` (where no cars are in view)",
                       locate(setup / "fp2_200ft", mapped, "--fallback", "sift")))
     return lines + [""]
@@ -311,8 +314,18 @@ def mavlink_section(work: Path) -> list[str]:
     return lines + [""]
 
 
+def ilkeston_section(work: Path) -> list[str]:
+    """Real DJI photos: self-calibrated telemetry georeferencing and key-region localization (kr-eval real)."""
+    from .ilkeston import ilkeston_section as section
+
+    return ["## Real flight: ilkeston (DJI Mini 2 photos, camera attitude not recorded)", "",
+            "Command: `kr-eval real OUT --only ilkeston` (the steps below are what it runs). "
+            f"Machine: {machine()}.", "", *section(default_data() / "ilkeston", work / "ilkeston")]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
-            "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section}
+            "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
+            "ilkeston": ilkeston_section}
 
 
 def main(target: str, only: list[str]) -> None:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from .ilkeston import ilkeston_section
 from .runner import REPO, Steps
 from .tables import Column, Table
 
@@ -83,7 +84,7 @@ def external(module: str, function: str) -> Callable[[Path, Path], Section]:
 CHECKS = [
     Check("cats-vehicles", "cats-vehicles", cats_vehicles),
     Check("uas-columbus", "uas-columbus", uas_columbus),
-    Check("ilkeston", "ilkeston", external("ilkeston", "ilkeston_section")),
+    Check("ilkeston", "ilkeston", ilkeston_section),
     Check("uav-satellite-pairs", "uav-satellite-pairs", external("satellite_pairs", "satellite_pairs_section")),
 ]
 

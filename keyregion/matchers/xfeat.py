@@ -146,15 +146,20 @@ def mutual_nearest(a: np.ndarray, b: np.ndarray, min_sim: float = 0.0) -> np.nda
 class XFeatMatcher(Matcher):
     """kornia XFeat keypoints and 64-D descriptors, mutual nearest neighbours on cosine similarity.
 
-    No CLAHE by default: the network averages the colour channels and instance-normalises the
-    image itself, so the RGB image goes in as it is (`clahe=True` feeds it CLAHE'd grey).
+    CLAHE'd grey by default, chosen by measurement although the network instance-normalises
+    its input itself (the VNS report's "raw input for learned matchers" was measured on LoFTR):
+    on the kr-sim paper flights against the other-day map (benchmarks/keypoint_modes.py, 64
+    frames, one thread) it locked 100 % (mean error 0.89 m) where raw RGB locked 97 % (1.68 m)
+    at 300 ft, and 88 % (20.5 m) against 80 % (43.4 m) at 200 ft. The real UAV-to-satellite
+    pairs (benchmarks/satellite_pairs.py) could not decide: neither registers either pair.
+    `clahe=False` feeds the RGB image as it is.
     Keypoints are integer pixels of the image resized to multiples of 32, reported at pixel
     centres in keyregion's convention.
     """
 
     name = "xfeat"
     config_class = XFeatConfig
-    default_preprocess = Preprocess(clahe=False)
+    default_preprocess = Preprocess(clahe=True)
     rotation_invariant = False
     query_options: ClassVar[frozenset[str]] = frozenset({"top_k", "rotations_deg", "min_cossim", "weights"})
     """`weights` is left out of the fingerprint as a path: its sha256 stands there instead."""

@@ -1,6 +1,6 @@
 """ilkeston (real DJI Mini 2 photos): self-calibration consistency and key-region localization.
 
-    python benchmarks/ilkeston.py OUT_DIR      (prints the Markdown section)
+    kr-eval real OUT --only ilkeston
 
 1. `kr-import photos` turns the 20 photos into a flight folder at 1600 px (~0.1 m/px, what
    the car detector was trained at).
@@ -15,14 +15,11 @@
 from __future__ import annotations
 
 import shutil
-import sys
 from dataclasses import replace
 from pathlib import Path
 
-from keyregion.bench.real import default_data
-from keyregion.bench.runner import kr
-from keyregion.calibration import flight_lines, levelled_rows
-from keyregion.flight import (
+from ..calibration import flight_lines
+from ..flight import (
     TELEMETRY_COLUMNS,
     TRUTH_COLUMNS,
     Flight,
@@ -30,24 +27,22 @@ from keyregion.flight import (
     write_metadata,
     write_rows,
 )
+from .runner import kr
 
 # (lines mapped, line localized), lines numbered 1-4 as in the data's README (line 2 is one photo)
 SPLITS = (((1, 3), 4), ((3, 4), 1))
 
 
 def sub_flight(flight: Flight, frames: list[int], out: Path, gps: bool = True) -> Path:
-    """A flight folder of some of `flight`'s frames (numbers kept); without `gps` its lat/lon are
-    blanked and its pitch/roll measured from the frames' own overlaps (`levelled_rows`)."""
+    """A flight folder of some of `flight`'s frames (numbers kept); without `gps` its lat/lon are blanked."""
     shutil.rmtree(out, ignore_errors=True)
     (out / "frames").mkdir(parents=True)
     rows = [r for r in flight.telemetry if r.frame in frames]
     for r in rows:
         shutil.copy(flight.frame_path(r.frame), out / "frames")
-    write_rows(out / "telemetry.csv", rows, TELEMETRY_COLUMNS)
+    write_rows(out / "telemetry.csv", rows if gps else [replace(r, lat=None, lon=None) for r in rows],
+               TELEMETRY_COLUMNS)
     write_metadata(out, flight.camera, flight.fps, flight.source, f"frames {frames} of {flight.root}")
-    if not gps:
-        levelled = [replace(r, lat=None, lon=None) for r in levelled_rows(Flight.open(out))]
-        write_rows(out / "telemetry.csv", levelled, TELEMETRY_COLUMNS)
     return out
 
 
@@ -72,11 +67,11 @@ def _fmt(c: dict) -> str:
     return f"{c['median_m']:.2f} / {c['p90_m']:.2f} ({c['matches']})"
 
 
-def ilkeston_section(work: Path) -> list[str]:
+def ilkeston_section(data: Path, work: Path) -> list[str]:
     """The ilkeston figures as Markdown lines: consistency before/after self-calibration, then localization."""
     work.mkdir(parents=True, exist_ok=True)
     flight_dir = work / "flight"
-    kr("kr-import", "photos", str(default_data() / "ilkeston"), str(flight_dir), "--max-width", "1600", "--overwrite")
+    kr("kr-import", "photos", str(data), str(flight_dir), "--max-width", "1600", "--overwrite")
     flight = Flight.open(flight_dir)
     full = kr("kr-map", str(flight_dir), "--georef", "telemetry", "-o", str(work / "all.json"), "--overwrite")
     cal = full["self_calibration"]
@@ -98,9 +93,9 @@ def ilkeston_section(work: Path) -> list[str]:
     lines += ["", *(f"Held out with the `{m}` model: opposite lines {_fmt(cal['held_out'][m]['opposite'])}." for m in other),
               "", "### ilkeston: key-region localization of a line flown the other way", "",
               "Dictionary: `kr-map MAPLINES --georef telemetry -o dict.json -q --json`; localization: "
-              "`kr-locate LOCLINE --dictionary dict.json --mode key-region --k 1 --truth truth.csv -q --json` with "
+              "`kr-locate LOCLINE --dictionary dict.json --k 1 --level-from-overlaps --truth truth.csv -q --json` with "
               "LOCLINE's lat/lon blanked (height and heading kept), its pitch/roll measured GPS-free from the "
-              "ground-plane homographies between its own consecutive photos (`calibration.levelled_rows`), and "
+              "ground-plane homographies between its own consecutive photos (`--level-from-overlaps`), and "
               "truth = its EXIF GPS. `--k 1`: with ~2 sightings per identity, 3 of 5 neighbours never agree.", "",
               "| mapped lines | localized line | identities | frames | lock rate | median error m | mean error m |",
               "|---|---|---|---|---|---|---|"]
@@ -112,15 +107,10 @@ def ilkeston_section(work: Path) -> list[str]:
         truth = write_truth(flight, by_line[target], work / f"{tag}_truth.csv")
         dictionary = work / f"{tag}.json"
         mapped_summary = kr("kr-map", str(map_dir), "--georef", "telemetry", "-o", str(dictionary), "--overwrite")
-        t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--mode", "key-region", "--k", "1",
+        t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--k", "1", "--level-from-overlaps",
                "--truth", str(truth), "-o", str(work / f"{tag}_track.csv"), "--overwrite")
         lines.append(f"| {' + '.join(map(str, mapped))} | {target} | {mapped_summary['identities']} | {t['frames']} | "
                      f"{t['lock_rate']:.0%} | {t.get('median_error_m', float('nan')):.1f} | "
                      f"{t.get('mean_error_m', float('nan')):.1f} |")
     return [*lines, ""]
 
-
-if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit(f"usage: python {Path(__file__).name} OUT_DIR")
-    print("\n".join(ilkeston_section(Path(sys.argv[1]))))
