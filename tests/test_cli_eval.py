@@ -103,23 +103,10 @@ def test_the_real_check_list_skips_a_check_whose_folder_is_missing(tmp_path):
     assert parts[:4] == ["## Here", "", "ran", ""] and "`gone`: skipped, no data folder" in parts[4]
 
 
-def test_the_real_checks_are_named_once_each_including_the_two_hooks():
+def test_the_real_checks_are_named_once_each():
     names = [c.name for c in real.CHECKS]
     assert names == ["cats-vehicles", "uas-columbus", "ilkeston", "uav-satellite-pairs"]
     assert len({c.folder for c in real.CHECKS}) == len(names)
-
-
-def test_a_hook_whose_module_is_not_in_the_install_is_skipped_with_a_line(tmp_path, monkeypatch):
-    monkeypatch.setattr(real, "REPO", tmp_path)
-    lines = real.external("nowhere", "nowhere_section")(tmp_path, tmp_path)
-    assert "benchmarks/nowhere.py" in lines[0] and "skipped" in lines[0]
-
-
-def test_a_hook_that_is_present_is_called_with_its_work_folder(tmp_path, monkeypatch):
-    (tmp_path / "benchmarks").mkdir()
-    (tmp_path / "benchmarks" / "demo.py").write_text("def demo_section(work):\n    return ['## Demo', str(work)]\n")
-    monkeypatch.setattr(real, "REPO", tmp_path)
-    assert real.external("demo", "demo_section")(tmp_path / "data", tmp_path / "w") == ["## Demo", str(tmp_path / "w")]
 
 
 def test_real_writes_its_page_and_json_summary_with_every_check_skipped(tmp_path, capsys):

@@ -248,7 +248,7 @@ def robustness_section(work: Path) -> list[str]:
 
 
 def reid_section(work: Path) -> list[str]:
-    """Top-1 re-identification of the Omni-Modeler and its baselines (benchmarks/reid.py)."""
+    """Top-1 re-identification of the Omni-Modeler and its baselines (keyregion/bench/reid.py)."""
     from .reid import format_table, paper_table
 
     setup = work / "paper0"
@@ -323,9 +323,23 @@ def ilkeston_section(work: Path) -> list[str]:
             f"Machine: {machine()}.", "", *section(default_data() / "ilkeston", work / "ilkeston")]
 
 
+def keypoints_section(work: Path) -> list[str]:
+    """The keypoint engines: same-day vs other-day map, CLAHE, cold start, a 4× map (issue #6)."""
+    from .keypoints import keypoint_section
+
+    return keypoint_section(work / "keypoints", quick=False, setup=_mapped(work).root)
+
+
+def satellite_section(work: Path) -> list[str]:
+    """Real UAV → satellite registration per engine (kr-eval real --only uav-satellite-pairs)."""
+    from .satellite import satellite_pairs_section
+
+    return satellite_pairs_section(default_data() / "uav-satellite-pairs", work / "satellite")
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
-            "ilkeston": ilkeston_section}
+            "keypoints": keypoints_section, "satellite": satellite_section, "ilkeston": ilkeston_section}
 
 
 def main(target: str, only: list[str]) -> None:

@@ -7,7 +7,6 @@ Everything here is evaluation only: nothing is trained on these data sets.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,6 +14,7 @@ from pathlib import Path
 
 from .ilkeston import ilkeston_section
 from .runner import REPO, Steps
+from .satellite import satellite_pairs_section
 from .tables import Column, Table
 
 Section = list  # Tables and/or Markdown lines, in page order
@@ -66,26 +66,11 @@ def uas_columbus(data: Path, work: Path) -> Section:
                          "is fitted on the sequence's own boxes, unannotated (identities are not used)."])]
 
 
-def external(module: str, function: str) -> Callable[[Path, Path], Section]:
-    """A check still written as `benchmarks/<module>.py: <function>(work) -> list[str]` in the repository."""
-
-    def run(data: Path, work: Path) -> Section:
-        path = REPO / "benchmarks" / f"{module}.py"
-        if not path.is_file():
-            return [f"(`{module}`: skipped, `benchmarks/{module}.py` is not in this install.)", ""]
-        spec = importlib.util.spec_from_file_location(f"keyregion_bench_{module}", path)
-        loaded = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(loaded)
-        return getattr(loaded, function)(work)
-
-    return run
-
-
 CHECKS = [
     Check("cats-vehicles", "cats-vehicles", cats_vehicles),
     Check("uas-columbus", "uas-columbus", uas_columbus),
     Check("ilkeston", "ilkeston", ilkeston_section),
-    Check("uav-satellite-pairs", "uav-satellite-pairs", external("satellite_pairs", "satellite_pairs_section")),
+    Check("uav-satellite-pairs", "uav-satellite-pairs", satellite_pairs_section),
 ]
 
 

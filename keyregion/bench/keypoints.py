@@ -1,11 +1,11 @@
 """kr-locate's keypoint engines on the paper setup: map of the same day vs another day, CLAHE
 on vs off, cold start from no prior at all, and the cost of fine tracking on a 4x larger map.
 
-    python benchmarks/keypoint_modes.py [--quick] [--setup PAPER_SETUP] [--work DIR]
+    make benchmark ... --only keypoints     (python benchmarks/run.py docs/BENCHMARKS.md --only keypoints)
 
-`--setup` reuses a `kr-sim paper` folder (else one is made in the work folder); indexes are
+`setup` reuses a `kr-sim paper` folder (else one is made in the work folder); indexes are
 cached in the work folder, so a second run only localizes (building them takes ~3 min of a
-first --quick run on 2 cores).
+first quick run on 2 cores).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ class Run:
 
 def paper_setup(work: Path, setup: Path | None) -> Path:
     """The `kr-sim paper` folder to measure on: the one given, or one made in `work`."""
-    from keyregion.sim.paper import make_paper_setup
+    from ..sim.paper import make_paper_setup
 
     if setup is not None:
         return setup
@@ -50,7 +50,7 @@ def larger_map(src: Path, out: Path) -> Path:
     the original stays where it was (same origin and resolution) and the flight still over it."""
     import rasterio
 
-    from keyregion.geo import write_geotiff
+    from ..geo import write_geotiff
 
     if out.exists():
         return out
@@ -62,16 +62,16 @@ def larger_map(src: Path, out: Path) -> Path:
 
 
 def index_for(ref_map, engine: str, path: Path, **options):
-    from keyregion.matchers import make_matcher
-    from keyregion.registration import MapIndex
+    from ..matchers import make_matcher
+    from ..registration import MapIndex
 
     return MapIndex.open_or_build(ref_map, path, make_matcher(engine, **options))
 
 
 def track(flight, ref_map, index) -> Run:
     """kr-locate --mode ENGINE over `flight`: the filter and tracker as the command runs them."""
-    from keyregion.localization import KeypointLocalizer, locate_flight, stage_seconds
-    from keyregion.tracks import track_summary, with_errors
+    from ..localization import KeypointLocalizer, locate_flight, stage_seconds
+    from ..tracks import track_summary, with_errors
 
     start = time.perf_counter()
     results = list(locate_flight(flight, KeypointLocalizer(ref_map, index, flight.camera), progress=False))
@@ -84,8 +84,8 @@ def track(flight, ref_map, index) -> Run:
 def cold_starts(flight, ref_map, index, frames: list[int]) -> tuple[int, int, float]:
     """(true locks, wrong locks, median seconds) of frames registered with no prior at all: no
     position, heading or scale (the barometer is not read; the registrar's scale pyramid runs)."""
-    from keyregion.geo import ground_distance_m
-    from keyregion.registration import Registrar, camera_position
+    from ..geo import ground_distance_m
+    from ..registration import Registrar, camera_position
 
     truth = {row.frame: row for row in flight.truth()}
     registrar, good, wrong, times = Registrar(index), 0, 0, []
@@ -109,9 +109,9 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
     """Markdown lines for the keypoint modes (see the module docstring)."""
     import torch
 
-    from keyregion.flight import Flight
-    from keyregion.geo import ReferenceMap
-    from keyregion.matchers import MATCHERS
+    from ..flight import Flight
+    from ..geo import ReferenceMap
+    from ..matchers import MATCHERS
 
     torch.set_num_threads(1)  # on shared cores one thread was steadier and faster than two
     work.mkdir(parents=True, exist_ok=True)
@@ -125,7 +125,7 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
     cold_frames = [rows[i].frame for i in np.linspace(0, len(rows) - 1, 2 if quick else 4).round().astype(int)]
     big = ReferenceMap.open(larger_map(setup / "world" / "map.tif", work / "map_4x.tif"))
     lines = [f"## Keypoint modes: same-day vs other-day map, CLAHE, cold start, map size ({'quick' if quick else 'full'})",
-             "", f"`python benchmarks/keypoint_modes.py{' --quick' if quick else ''}`: `kr-locate {FLIGHT} --mode "
+             "", f"`make benchmark` (`--only keypoints`): `kr-locate {FLIGHT} --mode "
              f"ENGINE --map MAP` (the first {n} frames, {flight.camera.width}×{flight.camera.height}) with the "
              "filter and tracker as the command runs them; one torch thread. Same-day map: "
              "`world/map_same_day.tif` (the flight-day scene with its cars at the map's 0.15 m/px); other-day: "
@@ -161,14 +161,3 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
               "|---|---|---|---|---|---|---|", *size_rows, ""]
     return lines
 
-
-if __name__ == "__main__":
-    import argparse
-
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true",
-                        help="8 frames; SIFT alone for the cold start (2 frames) and the 4x map; no CLAHE flip")
-    parser.add_argument("--setup", type=Path, help="an existing kr-sim paper folder")
-    parser.add_argument("--work", type=Path, default=Path("kr-keypoint-work"), help="indexes and the 4x map")
-    args = parser.parse_args()
-    print("\n".join(keypoint_section(args.work, args.quick, args.setup)))

@@ -1,6 +1,6 @@
 """Real UAV-to-satellite registration: which engine registers each UAV image to its satellite crop.
 
-    python benchmarks/satellite_pairs.py [--data DIR]
+    kr-eval real OUT --only uav-satellite-pairs
 
 Data: `shared/data/real/uav-satellite-pairs` (evaluation only; read in place, never copied).
 Each UAV image is registered as a frame by the production `Registrar` at a cold start with
@@ -20,8 +20,6 @@ import cv2
 import numpy as np
 from affine import Affine
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "real" / "uav-satellite-pairs"
 SCALES = (1.41, 1.0, 0.71, 0.5)  # satellite px per UAV px, unknown: swept in sqrt(2) steps
 ENGINES = {"SIFT, CLAHE": ("sift", {"clahe": True}), "SIFT, raw": ("sift", {"clahe": False}),
            "XFeat, raw": ("xfeat", {"clahe": False}), "XFeat, CLAHE": ("xfeat", {"clahe": True})}
@@ -39,7 +37,7 @@ class Pair:
 
 def example_gsd_m(meta: Path, width: int, height: int) -> float:
     """Mean metres per pixel of exampleOfData/satellite.png from its corner lat/lons (metaData)."""
-    from keyregion.geo import ground_distance_m
+    from ..geo import ground_distance_m
 
     (lat0, lon0), (lat1, lon1) = (tuple(map(float, line.split())) for line in meta.read_text().splitlines()[:2])
     return (ground_distance_m(lat0, lon0, lat1, lon0) / height + ground_distance_m(lat0, lon0, lat0, lon1) / width) / 2
@@ -77,9 +75,9 @@ def stats(err: np.ndarray, gsd_m: float | None) -> str:
 def register(engine: str, options: dict, pair: Pair, scale: float | None = None):
     """The production cold start: index the satellite image, register the UAV image at unknown
     scale, or at `scale` (satellite px per UAV px) where it is given."""
-    from keyregion.geo import ReferenceMap
-    from keyregion.matchers import make_matcher
-    from keyregion.registration import IndexConfig, MapIndex, Registrar, RegistrarConfig
+    from ..geo import ReferenceMap
+    from ..matchers import make_matcher
+    from ..registration import IndexConfig, MapIndex, Registrar, RegistrarConfig
 
     sat = rgb(pair.satellite)
     ref_map = ReferenceMap.from_array(sat, Affine(pair.gsd_m or 0.5, 0, 0.0, 0, -(pair.gsd_m or 0.5), 0.0),
@@ -93,8 +91,8 @@ def register(engine: str, options: dict, pair: Pair, scale: float | None = None)
 
 
 def loftr_note() -> str:
-    from keyregion.errors import InputError
-    from keyregion.matchers import make_matcher
+    from ..errors import InputError
+    from ..matchers import make_matcher
 
     try:
         make_matcher("loftr")
@@ -103,14 +101,14 @@ def loftr_note() -> str:
     return "LoFTR: weights found but the pair evaluation has no prior to render a window from; not run."
 
 
-def satellite_pairs_section(work: Path, data: Path = DATA) -> list[str]:
+def satellite_pairs_section(data: Path, work: Path) -> list[str]:
     """Markdown lines: per pair and engine, registered or not, inliers, error of the given correspondences."""
     del work  # everything is read in place
     import torch
 
     torch.set_num_threads(1)
     lines = ["## Real UAV → satellite pairs (`uav-satellite-pairs`)", "",
-             "Command: `python benchmarks/satellite_pairs.py`. Each UAV image is a frame registered by "
+             "Command: `kr-eval real OUT --only uav-satellite-pairs`. Each UAV image is a frame registered by "
              f"`Registrar` at a cold start (no position, heading or scale: scales {', '.join(map(str, SCALES))} "
              "satellite px per UAV px tried) against its satellite image as the map; errors are those of the "
              "provided correspondences through the returned homography: median / mean / p90, in satellite px "
@@ -144,11 +142,3 @@ def satellite_pairs_section(work: Path, data: Path = DATA) -> list[str]:
                          f"| {seconds:.1f} |")
     return lines + ["", loftr_note(), ""]
 
-
-if __name__ == "__main__":
-    import argparse
-
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, default=DATA)
-    args = parser.parse_args()
-    print("\n".join(satellite_pairs_section(Path("."), args.data)))
