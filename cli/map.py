@@ -87,6 +87,7 @@ def map_command(flight_path, output, map_path, georef, self_calibrate, index_pat
         summary["self_calibration"] = {**(calibration.summary() if calibration else {"pairs": 0}),
                                        "seconds": round(calibration_s, 2)}
         summary["seconds"] = round(summary["seconds"] + calibration_s, 2)  # the whole job, calibration included
+        summary.setdefault("warnings", []).extend(calibration.warnings if calibration else [])
         lines.append(calibration_line(calibration))
     report(summary, as_json, [*lines,
         f"{summary['registered_frames']}/{summary['frames']} frames georeferenced ({georef.method}), "

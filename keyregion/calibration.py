@@ -46,6 +46,7 @@ from .flight import Flight, TelemetryRow
 from .matchers import Features, SiftConfig, SiftMatcher
 
 MODELS = ("frame", "line")
+MAX_SCALE_CHANGE = 0.2  # of the logged height; see `Calibration.warnings`
 
 
 @dataclass(frozen=True)
@@ -157,6 +158,17 @@ class Calibration:
             return row
         return replace(row, heading_deg=f.heading_deg, pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
                        alt_m=row.alt_m - self.ground_offset_m)
+
+    @property
+    def warnings(self) -> list[str]:
+        """A ground offset far from the log means the GPS steps and the image motion disagree about
+        scale (a wrong focal length, or a GPS track interpolated from a log): kr-locate would later
+        refuse every fix whose height is 25 % off its barometer, so say it now."""
+        if abs(self.focal_scale - 1.0) <= MAX_SCALE_CHANGE:
+            return []
+        return [f"self-calibration put the ground {self.ground_offset_m:+.1f} m from the logged height (scale "
+                f"{self.focal_scale:.2f}): the GPS steps and the image motion disagree by more than "
+                f"{MAX_SCALE_CHANGE:.0%}; check the camera's focal length (flight.json) or pass --no-self-calibrate"]
 
     def summary(self) -> dict:
         """JSON-ready figures for kr-map's summary."""

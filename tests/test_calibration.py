@@ -109,6 +109,13 @@ def test_self_calibration_recovers_the_unlogged_tilt_heading_and_ground_height(s
         assert (f.heading_deg - t.heading_deg + 180) % 360 - 180 == pytest.approx(0.0, abs=1.0)
 
 
+def test_a_ground_far_from_the_logged_height_is_warned_about(synthetic):
+    cal = synthetic[3]
+    assert cal.warnings == []  # 8 m of 100 m
+    far = replace(cal, ground_offset_m=26.0, focal_scale=0.717)
+    assert "disagree by more than 20%" in far.warnings[0] and "--no-self-calibrate" in far.warnings[0]
+
+
 def test_self_calibration_is_deterministic(synthetic):
     _, log, matches, cal = synthetic
     again = calibrate_matches(CAMERA, _rows(log), log, matches)

@@ -337,9 +337,30 @@ def satellite_section(work: Path) -> list[str]:
     return satellite_pairs_section(default_data() / "uav-satellite-pairs", work / "satellite")
 
 
+def quick_section(work: Path) -> list[str]:
+    """`kr-eval paper --quick` end to end: its wall time on this machine (the issue's < 10 min) and its tables."""
+    import shutil
+
+    out = work / "quick"
+    start = time.perf_counter()
+    summary = kr("kr-eval", "paper", str(out), "--quick")
+    minutes = (time.perf_counter() - start) / 60
+    lines = ["## `kr-eval paper --quick`: the paper's tables in minutes", "",
+             f"Command: `kr-eval paper OUT --quick` (the same world and paths at half the frame rate, P 0.1/0.6/0.8, "
+             f"blur 0 and 7): **{minutes:.1f} min** wall time, simulation included. Machine: {machine()}.", ""]
+    for line in (out / "tables.md").read_text().splitlines()[4:]:  # below its own title and machine line
+        if line.startswith("!["):
+            name = line[line.index("(") + 1:-1]
+            shutil.copy(out / name, IMG / f"quick_{name}")
+            line = line.replace(f"({name})", f"(img/quick_{name})")
+        lines.append("#" + line if line.startswith("## ") else line)
+    return lines + ["", f"({len(summary['tables'])} tables; the full sweeps are in the sections above.)", ""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
-            "keypoints": keypoints_section, "satellite": satellite_section, "ilkeston": ilkeston_section}
+            "keypoints": keypoints_section, "satellite": satellite_section, "ilkeston": ilkeston_section,
+            "quick": quick_section}
 
 
 def main(target: str, only: list[str]) -> None:

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from .columbus import columbus_localization
 from .ilkeston import ilkeston_section
 from .runner import REPO, Steps
 from .satellite import satellite_pairs_section
@@ -54,16 +55,18 @@ def cats_vehicles(data: Path, work: Path) -> Section:
 
 
 def uas_columbus(data: Path, work: Path) -> Section:
-    """Top-1 re-identification on the real uas-columbus tracks: gallery first frame, queries last frame."""
+    """Top-1 re-identification on the real uas-columbus tracks (gallery first frame, queries last frame),
+    then localization of half of each sequence's frames from a dictionary of the other half."""
     from .reid import columbus_table
 
     rows = columbus_table(data)
     keys = list(dict.fromkeys(k for r in rows for k in r))
     return [Table("uas_columbus_reid", "Real imagery: re-identification on uas-columbus",
                   "kr-eval real OUT --only uas-columbus",
-                  [Column(k, ".1%") for k in keys], [[r.get(k) for k in keys] for r in rows],
+                  [Column(k, "" if k in ("gallery", "queries") else ".1%") for k in keys], [[r.get(k) for k in keys] for r in rows],
                   notes=["Queries as they are, turned 180° and turned by a seeded random angle; the Omni-Modeler "
-                         "is fitted on the sequence's own boxes, unannotated (identities are not used)."])]
+                         "is fitted on the sequence's own boxes, unannotated (identities are not used)."]),
+            *columbus_localization(data, work)]
 
 
 CHECKS = [
