@@ -33,7 +33,7 @@ def matcher():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # on shared cores one thread was up to 10x faster than two
     # RGB as it is: the sub-pixel precision pinned here is the network's on this texture; the
-    # CLAHE default was chosen on simulated flights (benchmarks/keypoint_modes.py)
+    # CLAHE default was chosen on simulated flights (keyregion/bench/keypoints.py)
     yield make_matcher("xfeat", clahe=False)
     torch.set_num_threads(threads)
 

@@ -318,9 +318,19 @@ def ilkeston_section(work: Path) -> list[str]:
     """Real DJI photos: self-calibrated telemetry georeferencing and key-region localization (kr-eval real)."""
     from .ilkeston import ilkeston_section as section
 
+    import shutil
+
+    lines = section(default_data() / "ilkeston", work / "ilkeston")
+    pictures = {"all_identities.png": "ilkeston_identities.png", "map13_loc4_track.png": "ilkeston_line4_track.png",
+                "map34_loc1_track.png": "ilkeston_line1_track.png"}
+    for made, name in pictures.items():
+        shutil.copy(work / "ilkeston" / made, IMG / name)
     return ["## Real flight: ilkeston (DJI Mini 2 photos, camera attitude not recorded)", "",
             "Command: `kr-eval real OUT --only ilkeston` (the steps below are what it runs). "
-            f"Machine: {machine()}.", "", *section(default_data() / "ilkeston", work / "ilkeston")]
+            f"Machine: {machine()}.", "", *lines,
+            "| identities of all 20 photos (self-calibrated) | line 4 localized from lines 1 + 3 | "
+            "line 1 localized from lines 3 + 4 |", "|---|---|---|",
+            "| " + " | ".join(f"![{name}](img/{name})" for name in pictures.values()) + " |", ""]
 
 
 def keypoints_section(work: Path) -> list[str]:
@@ -335,6 +345,14 @@ def satellite_section(work: Path) -> list[str]:
     from .satellite import satellite_pairs_section
 
     return satellite_pairs_section(default_data() / "uav-satellite-pairs", work / "satellite")
+
+
+def columbus_section(work: Path) -> list[str]:
+    """uas-columbus: key-region localization of frames from a dictionary of their neighbours (kr-eval real)."""
+    from .columbus import columbus_localization
+
+    return [line for table in columbus_localization(default_data() / "uas-columbus", work / "columbus")
+            for line in table.markdown(machine())]
 
 
 def quick_section(work: Path) -> list[str]:
@@ -360,7 +378,7 @@ def quick_section(work: Path) -> list[str]:
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "ilkeston": ilkeston_section,
-            "quick": quick_section}
+            "columbus": columbus_section, "quick": quick_section}
 
 
 def main(target: str, only: list[str]) -> None:

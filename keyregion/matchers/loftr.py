@@ -29,7 +29,7 @@ class LoFTRConfig:
     """LoFTR knobs. `max_side` is the working resolution: both images are shrunk by the one
     factor that brings the frame's longer side to it (their ground scales stay equal). Cost
     grows with pixels: a tracked 1280x720 frame (640x360 against its 865x585 window) took 9.9 s
-    on one thread (benchmarks/keypoint_modes.py setup, random weights: timing only).
+    on one thread (the keypoint-modes benchmark setup, random weights: timing only).
     `min_confidence` drops coarse matches at or below it (kornia already drops those under
     0.2). `weights` is the path of a checkpoint (default: the torch hub cache)."""
 

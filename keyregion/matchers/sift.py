@@ -45,7 +45,7 @@ class SiftMatcher(Matcher):
 
     CLAHE is on by default: against the other-day map it raised tracking from 85 % to 95 %
     (mapping flight, 300 ft), 91 % to 100 % (300 ft) and 72 % to 100 % (200 ft), as the VNS
-    report found for SIFT on real video. Rechecked with the filter (benchmarks/keypoint_modes.py,
+    report found for SIFT on real video. Rechecked with the filter (keyregion/bench/keypoints.py,
     64 frames): 95 % vs 91 % locked at 300 ft, 97 % vs 72 % at 200 ft, for a mean error of
     1.1 m instead of 0.5-0.8 m (CLAHE lets in weaker, less precise matches). The real
     UAV-to-satellite pairs could not decide (neither setting registers them). The VNS report

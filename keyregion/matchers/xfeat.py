@@ -148,10 +148,10 @@ class XFeatMatcher(Matcher):
 
     CLAHE'd grey by default, chosen by measurement although the network instance-normalises
     its input itself (the VNS report's "raw input for learned matchers" was measured on LoFTR):
-    on the kr-sim paper flights against the other-day map (benchmarks/keypoint_modes.py, 64
+    on the kr-sim paper flights against the other-day map (keyregion/bench/keypoints.py, 64
     frames, one thread) it locked 100 % (mean error 0.89 m) where raw RGB locked 97 % (1.68 m)
     at 300 ft, and 88 % (20.5 m) against 80 % (43.4 m) at 200 ft. The real UAV-to-satellite
-    pairs (benchmarks/satellite_pairs.py) could not decide: neither registers either pair.
+    pairs (keyregion/bench/satellite.py) could not decide: neither registers either pair.
     `clahe=False` feeds the RGB image as it is.
     Keypoints are integer pixels of the image resized to multiples of 32, reported at pixel
     centres in keyregion's convention.
