@@ -244,7 +244,7 @@ def draw_identities(path: str | Path, dictionary: IdentityDictionary, ref_map: R
                             bbox={"boxstyle": "round,pad=0.1", "facecolor": "white", "alpha": 0.7, "linewidth": 0},
                             zorder=4)
     n_det = int(counts.sum())
-    ax.set_title(f"{dictionary.source.get('flight', 'dictionary')}: {counts.size} identities, {n_det} detections"
+    ax.set_title(f"{Path(dictionary.source.get('flight', 'dictionary')).name}: {counts.size} identities, {n_det} detections"
                  + (f" ({n_det / counts.size:.1f} per identity)" if counts.size else ""))
     return _save_figure(path, fig)
 
