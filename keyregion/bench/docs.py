@@ -242,6 +242,9 @@ def robustness_section(work: Path) -> list[str]:
     lines.append(_row("15° forward camera tilt, not logged, with `--level-from-overlaps`",
                       locate(work / f"case{list(cases).index('15° forward camera tilt, not logged')}", mapped,
                              "--level-from-overlaps")))
+    for feet in (300, 200):
+        lines.append(_row(f"{feet} ft, with `--level-from-overlaps`", locate(setup / f"fp2_{feet}ft", mapped,
+                                                                             "--level-from-overlaps")))
     lines.append(_row("200 ft, with `--fallback sift` (where no cars are in view)",
                       locate(setup / "fp2_200ft", mapped, "--fallback", "sift")))
     return lines + [""]
