@@ -35,7 +35,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from .camera import (
-    _BODY_FROM_NADIR_CAMERA,
+    BODY_FROM_NADIR_CAMERA,
     Intrinsics,
     Pose,
     footprint,
@@ -416,7 +416,7 @@ def ground_normal_in_camera(camera: Intrinsics, m: PairMatches) -> np.ndarray | 
 def level_from_up(up_camera: np.ndarray) -> tuple[float, float]:
     """(pitch, roll) in degrees of the Pose whose camera sees the ground's up as `up_camera`
     (tilt 0): up in the body is (sin p, -cos p sin r, -cos p cos r)."""
-    up_body = _BODY_FROM_NADIR_CAMERA @ up_camera
+    up_body = BODY_FROM_NADIR_CAMERA @ up_camera
     pitch = math.degrees(math.asin(float(np.clip(up_body[0], -1.0, 1.0))))
     return pitch, math.degrees(math.atan2(-up_body[1], -up_body[2]))
 

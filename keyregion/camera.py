@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 # Nadir camera axes (columns x_c, y_c, z_c) in the body frame FRD (forward, right, down):
 # image right = right wing, image down = backward (so image up = forward), optical axis = down.
-_BODY_FROM_NADIR_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+BODY_FROM_NADIR_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 _ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
@@ -146,7 +146,7 @@ def rotation_enu_from_camera(pose: Pose) -> np.ndarray:
     yaw, pitch, roll, tilt = np.radians(
         [pose.heading_deg, pose.pitch_deg, pose.roll_deg, pose.tilt_deg]
     )
-    body_from_camera = _ry(tilt) @ _BODY_FROM_NADIR_CAMERA
+    body_from_camera = _ry(tilt) @ BODY_FROM_NADIR_CAMERA
     ned_from_body = _rz(yaw) @ _ry(pitch) @ _rx(roll)
     return _ENU_FROM_NED @ ned_from_body @ body_from_camera
 

@@ -9,6 +9,7 @@ paper's Tables 1–3 come from `keyregion.bench.paper`, as `kr-eval paper` write
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -176,7 +177,7 @@ def pipeline_section(work: Path) -> list[str]:
     lines += ["Table 1 (the paper's: IoU threshold → identities, detections per identity):", "",
               *table1(_mapped(work), Steps()).markdown(machine(), heading=False)]
     lines += ["", "## Localization: `kr-locate` key-region mode on Flight Path #2", "",
-              "Command: `kr-locate fp2_XXXft --dictionary fp1.json --truth fp2_XXXft/truth.csv` (defaults). Error is "
+              "Command: `kr-locate fp2_<H>ft --dictionary fp1.json --truth fp2_<H>ft/truth.csv` (defaults). Error is "
               "the ground distance from the filtered track to the true camera position, over frames with a position.", "",
               "| flight | frames | lock rate | mean error | median | RMSE | max | frames/s | per frame: detect / encode / match / pose |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -235,13 +236,12 @@ def robustness_section(work: Path) -> list[str]:
               "Each is Flight Path #2 re-flown with one change, localized against the Flight Path #1 dictionary "
               "(1280×720, 70° HFOV, 300 ft). The last row is the transfer case: another camera at another height.", "",
               *header]
-    for number, (name, config) in enumerate(cases.items()):
-        folder = work / f"case{number}"
-        simulate_flight(world, config, folder, progress=False)
-        lines.append(_row(name, locate(folder, mapped)))
+    folders = {name: work / f"case{number}" for number, name in enumerate(cases)}
+    for name, config in cases.items():
+        simulate_flight(world, config, folders[name], progress=False)
+        lines.append(_row(name, locate(folders[name], mapped)))
     lines.append(_row("15° forward camera tilt, not logged, with `--level-from-overlaps`",
-                      locate(work / f"case{list(cases).index('15° forward camera tilt, not logged')}", mapped,
-                             "--level-from-overlaps")))
+                      locate(folders["15° forward camera tilt, not logged"], mapped, "--level-from-overlaps")))
     for feet in (300, 200):
         lines.append(_row(f"{feet} ft, with `--level-from-overlaps`", locate(setup / f"fp2_{feet}ft", mapped,
                                                                              "--level-from-overlaps")))
@@ -319,21 +319,22 @@ def mavlink_section(work: Path) -> list[str]:
 
 def ilkeston_section(work: Path) -> list[str]:
     """Real DJI photos: self-calibrated telemetry georeferencing and key-region localization (kr-eval real)."""
+    from .ilkeston import SPLITS, split_tag
     from .ilkeston import ilkeston_section as section
 
-    import shutil
-
     lines = section(default_data() / "ilkeston", work / "ilkeston")
-    pictures = {"all_identities.png": "ilkeston_identities.png", "map13_loc4_track.png": "ilkeston_line4_track.png",
-                "map34_loc1_track.png": "ilkeston_line1_track.png"}
-    for made, name in pictures.items():
+    pictures = {"all_identities.png": ("ilkeston_identities.png", "identities of all 20 photos (self-calibrated)")}
+    pictures |= {f"{split_tag(mapped, target)}_track.png": (f"ilkeston_line{target}_track.png",
+                                                           f"line {target} localized from lines "
+                                                           f"{' + '.join(map(str, mapped))}")
+                 for mapped, target in SPLITS}
+    for made, (name, _) in pictures.items():
         shutil.copy(work / "ilkeston" / made, IMG / name)
     return ["## Real flight: ilkeston (DJI Mini 2 photos, camera attitude not recorded)", "",
             "Command: `kr-eval real OUT --only ilkeston` (the steps below are what it runs). "
             f"Machine: {machine()}.", "", *lines,
-            "| identities of all 20 photos (self-calibrated) | line 4 localized from lines 1 + 3 | "
-            "line 1 localized from lines 3 + 4 |", "|---|---|---|",
-            "| " + " | ".join(f"![{name}](img/{name})" for name in pictures.values()) + " |", ""]
+            "| " + " | ".join(caption for _, caption in pictures.values()) + " |", "|---" * len(pictures) + "|",
+            "| " + " | ".join(f"![{name}](img/{name})" for name, _ in pictures.values()) + " |", ""]
 
 
 def keypoints_section(work: Path) -> list[str]:
@@ -360,8 +361,6 @@ def columbus_section(work: Path) -> list[str]:
 
 def quick_section(work: Path) -> list[str]:
     """`kr-eval paper --quick` end to end: its wall time on this machine (the issue's < 10 min) and its tables."""
-    import shutil
-
     out = work / "quick"
     start = time.perf_counter()
     summary = kr("kr-eval", "paper", str(out), "--quick")

@@ -33,6 +33,11 @@ from .runner import kr
 SPLITS = (((1, 3), 4), ((3, 4), 1))
 
 
+def split_tag(mapped: tuple[int, ...], target: int) -> str:
+    """The file-name stem of one split's outputs (`<tag>_track.png`, …)."""
+    return f"map{''.join(map(str, mapped))}_loc{target}"
+
+
 def sub_flight(flight: Flight, frames: list[int], out: Path, gps: bool = True) -> Path:
     """A flight folder of some of `flight`'s frames (numbers kept); without `gps` its lat/lon are blanked."""
     shutil.rmtree(out, ignore_errors=True)
@@ -101,7 +106,7 @@ def ilkeston_section(data: Path, work: Path) -> list[str]:
               "|---|---|---|---|---|---|---|"]
     by_line = line_frames(flight)
     for mapped, target in SPLITS:
-        tag = f"map{''.join(map(str, mapped))}_loc{target}"
+        tag = split_tag(mapped, target)
         map_dir = sub_flight(flight, [f for line in mapped for f in by_line[line]], work / f"{tag}_map")
         loc_dir = sub_flight(flight, by_line[target], work / f"{tag}_loc", gps=False)
         truth = write_truth(flight, by_line[target], work / f"{tag}_truth.csv")

@@ -156,7 +156,7 @@ def table2(setup: Setup, steps: Steps) -> Table:
                   [Column("altitude ft"), Column("P"), Column("votes needed of k = 5"), Column("lock rate", ".3f"),
                    Column("mean error m", ".2f"), Column("median m", ".2f"), Column("frames/s", ".2f"),
                    Column("paper mean error m", ".2f"), Column("paper FPS", ".2f")],
-                  notes=["Each row: `kr-locate fp2_XXXft --dictionary fp1.json --prob-threshold P`. "
+                  notes=["Each row: `kr-locate fp2_<H>ft --dictionary fp1.json --prob-threshold P`. "
                          "The paper's column is its headline figure per altitude (DESIGN §5 gives no per-threshold "
                          "figures). Error: ground distance from the filtered track to the true camera position."],
                   plot=Plot("P", ("mean error m",), series="altitude ft"))
