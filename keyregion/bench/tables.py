@@ -73,7 +73,7 @@ class Table:
             return None
         names = [c.name for c in self.columns]
         x, series = names.index(self.plot.x), names.index(self.plot.series) if self.plot.series else None
-        fig = Figure(figsize=(6.4, 4.0), dpi=110)
+        fig = Figure(figsize=(8.0, 4.0), dpi=110)
         ax = fig.add_subplot()
         groups = list(dict.fromkeys(row[series] for row in self.rows)) if series is not None else [None]
         for group in groups:
@@ -86,8 +86,9 @@ class Table:
         ax.set_xlabel(self.plot.x)
         ax.set_ylabel(self.plot.ylabel or self.plot.ys[0])
         ax.set_title(self.title, fontsize=9)
+        ax.set_ylim(bottom=0.0)  # errors and rates read against zero, not against the best row
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # never over a point
         fig.tight_layout()
         with atomic_path(path) as tmp:
             FigureCanvasAgg(fig).print_png(str(tmp))
