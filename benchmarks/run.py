@@ -2,7 +2,8 @@
 
     python benchmarks/run.py docs/BENCHMARKS.md      (or: make benchmark)
 
-The sections live in the installed package (`keyregion.bench.docs`), beside what `kr-eval` runs.
+The sections live beside this file (`sections.py`): they write the checkout's docs/, so they
+are developer code, not part of the installed package; what they measure is `keyregion.bench`.
 """
 
 from __future__ import annotations
@@ -10,8 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from keyregion.bench.docs import SECTIONS, main
-from keyregion.bench.runner import splice as _splice  # noqa: F401  (tests/test_benchmarks_splice.py)
+from sections import SECTIONS, main
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)

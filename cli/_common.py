@@ -2,19 +2,63 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
 import traceback
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import click
 
+from keyregion.detection import DETECTORS, DetectorSpec, SliceConfig
+from keyregion.detection.sliced import MATCH_METRICS, POSTPROCESS_TYPES
 from keyregion.errors import InputError
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object on stdout (last line).")
 overwrite_option = click.option("--overwrite", is_flag=True, help="Replace OUT if it exists (atomically, only on success).")
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+detections_option = click.option(
+    "--detections", "detections_path", type=click.Path(path_type=Path),
+    help="Use these detections (kr-detect JSON or COCO results, keyed by frame file name) instead of a detector.")
+_slices = SliceConfig()
+
+
+def detector_options(command: Callable) -> Callable:
+    """The detector and slicing options of kr-detect, kr-map and kr-locate, handed to the
+    command as one `detector: DetectorSpec` (validated here, before any work starts)."""
+
+    @functools.wraps(command)
+    def with_spec(*args, detector, model_path, config_path, classes, confidence, slice_size, overlap, standard_pred,
+                  postprocess, match_metric, match_threshold, **kwargs):
+        slicing = SliceConfig(slice_size=slice_size, overlap=overlap, standard_pred=standard_pred,
+                              postprocess=postprocess, match_metric=match_metric, match_threshold=match_threshold,
+                              confidence=confidence,
+                              classes=tuple(c.strip() for c in classes.split(",") if c.strip()) if classes else None)
+        slicing.validate()
+        return command(*args, detector=DetectorSpec(detector, model_path, config_path, slicing), **kwargs)
+
+    options = [
+        click.option("--detector", type=click.Choice(DETECTORS), default="builtin", show_default=True,
+                     help="builtin (CarNet, ships with keyregion) or any SAHI backend (needs its extra)."),
+        click.option("--model-path", help="Weights of the detector (builtin: a CarNet state dict)."),
+        click.option("--config-path", help="Model config, for backends that need one (mmdet)."),
+        click.option("--classes", help="Comma-separated class names to keep, e.g. car,van,truck."),
+        click.option("--confidence", default=_slices.confidence, show_default=True, help="Minimum score kept."),
+        click.option("--slice-size", default=_slices.slice_size, show_default=True, help="SAHI slice size (px)."),
+        click.option("--overlap", default=_slices.overlap, show_default=True, help="SAHI slice overlap ratio."),
+        click.option("--standard-pred/--no-standard-pred", default=_slices.standard_pred, show_default=True,
+                     help="Also run the detector on the whole frame."),
+        click.option("--postprocess", type=click.Choice(POSTPROCESS_TYPES), default=_slices.postprocess,
+                     show_default=True),
+        click.option("--match-metric", type=click.Choice(MATCH_METRICS), default=_slices.match_metric,
+                     show_default=True),
+        click.option("--match-threshold", default=_slices.match_threshold, show_default=True),
+    ]
+    for option in reversed(options):
+        with_spec = option(with_spec)
+    return with_spec
 
 
 def entry_point(command: click.Command, prog: str) -> Callable[[Sequence[str] | None], None]:

@@ -15,7 +15,7 @@ from keyregion.bench.real import CHECKS, default_data, run_checks
 from keyregion.bench.runner import Steps, machine, pick
 from keyregion.bench.tables import Table, write_tables
 from keyregion.errors import InputError
-from keyregion.flight import atomic_folder
+from keyregion.fileio import atomic_folder
 
 from ._common import entry_point, json_option, overwrite_option, report
 
@@ -66,7 +66,7 @@ def paper(out, quick, seed, only, overwrite, _quiet, as_json) -> None:
 @eval_group.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--data", type=click.Path(path_type=Path),
-              help="The real data sets' root [default: $KEYREGION_DATA, else ../shared/data/real beside the repo].")
+              help="The real data sets' root [default: the kr-data cache, `kr-data path`; kr-data fetch NAME fills it].")
 @click.option("--only", help=f"Comma-separated checks: {','.join(c.name for c in CHECKS)} [default: all].")
 @overwrite_option
 @quiet_option

@@ -9,8 +9,8 @@ from pathlib import Path
 import click
 
 from keyregion.geo import ReferenceMap
-from keyregion.matchers import MATCHERS, make_matcher
-from keyregion.registration import IndexConfig, MapIndex
+from keyregion.mapindex import IndexConfig, MapIndex, index_engines
+from keyregion.matchers import make_matcher
 
 from ._common import entry_point, json_option, overwrite_option, quiet_option, report
 
@@ -20,7 +20,7 @@ _defaults = IndexConfig()
 @click.command(help=__doc__)
 @click.argument("map_path", metavar="MAP", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Index file to write (.npz).")
-@click.option("--matcher", type=click.Choice(sorted(MATCHERS)), default="sift", show_default=True)
+@click.option("--matcher", type=click.Choice(index_engines()), default="sift", show_default=True)
 @click.option("--features-per-mpx", default=_defaults.features_per_mpx, show_default=True,
               help="Feature density cap per tile (scales the index with map area).")
 @click.option("--nms-radius-px", default=_defaults.nms_radius_px, show_default=True,

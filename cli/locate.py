@@ -11,23 +11,21 @@ from pathlib import Path
 import click
 
 from keyregion.calibration import levelled_rows
+from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.errors import InputError
 from keyregion.filtering import FilterConfig
-from keyregion.flight import Flight, read_truth
+from keyregion.flight import Flight, frame_name, read_truth
 from keyregion.geo import ReferenceMap
-from keyregion.localization import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, LocateConfig, locate_flight, stage_seconds
-from keyregion.matchers import MATCHERS, PAIR_MATCHERS
+from keyregion.localization import KEY_REGION, LocateConfig, build_localizer, locate_flight, localizer_modes, stage_seconds
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
 from keyregion.plots import plot_errors, plot_track
-from keyregion.registration import COLD_START_HELP, MapIndex, WindowRegistrar
+from keyregion.registration import registrar_engines
 from keyregion.tracks import track_summary, with_errors, write_geojson, write_gpx, write_track_csv
 
-from ._common import entry_point, json_option, overwrite_option, quiet_option, report
-from .detect import detection_source, detections_option, detector_options
+from ._common import detections_option, detector_options, entry_point, json_option, overwrite_option, quiet_option, report
 
 _defaults = LocateConfig()
-MODES = ("key-region", *sorted(MATCHERS | PAIR_MATCHERS))
 
 
 def _latlon(ctx, param, value):
@@ -42,25 +40,14 @@ def _latlon(ctx, param, value):
     return lat, lon
 
 
-def keypoint_localizer(engine, flight, ref_map, index_path, frame, quiet, weights=None) -> KeypointLocalizer:
-    if ref_map is None:
-        raise click.UsageError(f"{engine} keypoints match against a reference map: pass --map MAP")
-    options = {} if weights is None else {"weights": str(weights)}
-    if engine in PAIR_MATCHERS:  # detector-free: matched against map windows, nothing to index
-        return KeypointLocalizer(ref_map, WindowRegistrar(ref_map, PAIR_MATCHERS[engine].from_options(**options)),
-                                 flight.camera, frame=frame)
-    index = MapIndex.open_or_build(ref_map, index_path, MATCHERS[engine].from_options(**options), progress=not quiet)
-    return KeypointLocalizer(ref_map, index, flight.camera, frame=frame)
-
-
 @click.command(help=__doc__)
 @click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
 @click.option("--dictionary", "dictionary_path", type=click.Path(path_type=Path),
               help="Identity dictionary from kr-map (key-region mode).")
-@click.option("--mode", type=click.Choice(MODES), default="key-region", show_default=True,
+@click.option("--mode", type=click.Choice(localizer_modes()), default=KEY_REGION, show_default=True,
               help="key-region (cars against the dictionary) or a keypoint engine against --map.")
 @click.option("--map", "map_path", type=click.Path(path_type=Path), help="Reference map (keypoint modes; plots).")
-@click.option("--fallback", type=click.Choice(sorted(MATCHERS)),
+@click.option("--fallback", type=click.Choice(sorted(registrar_engines(indexed_only=True))),
               help="Key-region mode: where too few cars are in view, localize by this keypoint engine against --map.")
 @click.option("--index", "index_path", type=click.Path(path_type=Path),
               help="Map index file (kr-index); built and saved here when missing.")
@@ -91,10 +78,9 @@ def keypoint_localizer(engine, flight, ref_map, index_path, frame, quiet, weight
 @overwrite_option
 @quiet_option
 @json_option
-def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k, prob_threshold,
-           level_from_overlaps, init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector, detections, model_path, config_path, classes, confidence, slice_size,
-           overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, overwrite, quiet,
-           as_json) -> None:
+def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k,
+           prob_threshold, level_from_overlaps, init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector,
+           detections_path, backbone_weights, overwrite, quiet, as_json) -> None:
     output = output or Path(f"{Path(flight_path).name}_track.csv")
     if output.exists() and not overwrite:
         raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
@@ -103,28 +89,16 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
     truth = read_truth(truth_path) if truth_path else None
     ref_map = ReferenceMap.open(map_path) if map_path else None
-    if mode == "key-region":
-        if dictionary_path is None:
-            raise click.UsageError("key-region mode needs --dictionary DICT.json (made by kr-map)")
-        dictionary = IdentityDictionary.load(dictionary_path)
-        localizer = KeyRegionLocalizer(dictionary, flight.camera,
-                                       LocateConfig(k=k, prob_threshold=prob_threshold), backbone_weights)
-        warnings = localizer.warnings
-        source = detection_source(flight, detector, detections, model_path, config_path, classes, confidence,
-                                  slice_size, overlap, standard_pred, postprocess, match_metric, match_threshold)
-        if fallback:
-            localizer = FallbackLocalizer(localizer, keypoint_localizer(fallback, flight, ref_map, index_path,
-                                                                        localizer.frame, quiet, weights_path))
-    else:
-        warnings = []
-        localizer, source = keypoint_localizer(mode, flight, ref_map, index_path, None, quiet, weights_path), None
-        if mode in PAIR_MATCHERS and init_latlon is None:
-            raise click.UsageError(f"--mode {mode}: {COLD_START_HELP}")
-    init_en = localizer.frame.to_enu(*init_latlon) if init_latlon else None
+    dictionary = IdentityDictionary.load(dictionary_path) if dictionary_path and mode == KEY_REGION else None
+    localizer = build_localizer(mode, flight.camera, dictionary=dictionary, ref_map=ref_map, index=index_path,
+                                config=LocateConfig(k=k, prob_threshold=prob_threshold), fallback=fallback,
+                                engine_options=None if weights_path is None else {"weights": str(weights_path)},
+                                backbone_weights=backbone_weights, progress=not quiet)
+    source = detection_source([frame_name(f) for f in flight.frames], detector, detections_path) \
+        if mode == KEY_REGION else None
     if mavlink_url:
         parse_url(mavlink_url)  # a bad URL fails before any frame is processed
-    frames = locate_flight(flight, localizer, source, FilterConfig(coast_s=coast_s), init_en=init_en,
-                           progress=not quiet)
+    frames = locate_flight(flight, localizer, source, FilterConfig(coast_s=coast_s), init_latlon, progress=not quiet)
     start = time.perf_counter()
     with contextlib.ExitStack() as stack:
         bridge = stack.enter_context(MavlinkBridge(mavlink_url, MavlinkConfig(profile=mavlink_profile))) \
@@ -145,14 +119,14 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
             raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
     paths = {"track": write_track_csv(output, points), "geojson": write_geojson(output.with_suffix(".geojson"), points),
              "gpx": write_gpx(output.with_suffix(".gpx"), points)}
-    identities = dictionary.centers_latlon() if mode == "key-region" else None
+    identities = dictionary.centers_latlon() if dictionary is not None else None
     paths["png"] = plot_track(output.with_suffix(".png"), points, truth, ref_map, identities)
     if truth is not None:
         paths["errors_png"] = plot_errors(output.with_name(output.stem + "_errors.png"), points)
     summary = {**track_summary(points), "mode": mode, "seconds": round(seconds, 2),
                "fps": round(len(points) / seconds, 3) if seconds else 0.0,
-               "stage_seconds": stage_seconds([r.fix for r in results]), **{k: str(v) for k, v in paths.items()},
-               "warnings": warnings}
+               "stage_seconds": stage_seconds(results), **{k: str(v) for k, v in paths.items()},
+               "warnings": localizer.warnings}
     lines = [f"{summary['locked_frames']}/{summary['frames']} frames locked ({summary['lock_rate']:.0%}) "
              f"at {summary['fps']} frames/s → {output}"]
     if "mean_error_m" in summary:

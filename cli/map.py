@@ -8,16 +8,16 @@ from pathlib import Path
 import click
 
 from keyregion.calibration import Calibration, CalibrationConfig
+from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.encoders import OmniModeler
-from keyregion.flight import Flight
+from keyregion.flight import Flight, frame_name
 from keyregion.geo import ReferenceMap
 from keyregion.georeference import GEOREF_METHODS, flight_georeferencer
 from keyregion.mapping import MappingConfig, map_flight
 from keyregion.plots import draw_identities
 
-from ._common import entry_point, json_option, overwrite_option, quiet_option, report
-from .detect import detection_source, detections_option, detector_options
+from ._common import detections_option, detector_options, entry_point, json_option, overwrite_option, quiet_option, report
 
 _defaults = MappingConfig()
 
@@ -55,17 +55,15 @@ _defaults = MappingConfig()
 @quiet_option
 @json_option
 def map_command(flight_path, output, map_path, georef, self_calibrate, index_path, iou_threshold, min_detections,
-                min_support, views_per_identity, detector, detections, model_path, config_path, classes, confidence, slice_size,
-                overlap, standard_pred, postprocess, match_metric, match_threshold, backbone_weights, encoder_from,
-                seed, png, overwrite, quiet, as_json) -> None:
+                min_support, views_per_identity, detector, detections_path, backbone_weights, encoder_from, seed, png,
+                overwrite, quiet, as_json) -> None:
     if output.exists() and not overwrite:
         raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
     flight = Flight.open(flight_path)
     ref_map = ReferenceMap.open(map_path) if map_path else None
     config = MappingConfig(iou_threshold=iou_threshold, min_detections=min_detections, min_support=min_support,
                            views_per_identity=views_per_identity, encoder={"random_state": seed})
-    source = detection_source(flight, detector, detections, model_path, config_path, classes, confidence,
-                              slice_size, overlap, standard_pred, postprocess, match_metric, match_threshold)
+    source = detection_source([frame_name(f) for f in flight.frames], detector, detections_path)
     encoder = None
     if encoder_from:
         encoder = OmniModeler.from_state(IdentityDictionary.load(encoder_from).encoder, backbone_weights)

@@ -8,8 +8,9 @@ flight lines (ilkeston). Overlapping photos fix that: a point matched between tw
 must project to one ground point from both. So
 
 1. pairs are chosen by the overlap of their nadir footprints (opposite-line pairs too);
-2. each pair is matched with our SIFT engine (rotation-invariant: a southbound photo is
-   turned 180° to a northbound one), ratio test, and a seeded RANSAC homography;
+2. each pair is matched with a keypoint engine chosen by name (SIFT by default, which is
+   rotation-invariant: a southbound photo is turned 180° to a northbound one; an engine that
+   is not describes each photo at its `frame_rotations_deg`), and a seeded RANSAC homography;
 3. with the GPS positions held fixed, the attitudes are refined by robust least squares on
    the ground distance between the two projections of every inlier, with a weak prior
    toward the logged heading and attitude, plus one global ground-height offset (the
@@ -43,7 +44,8 @@ from .camera import (
 )
 from .errors import InputError
 from .flight import Flight, TelemetryRow
-from .matchers import Features, SiftConfig, SiftMatcher
+from .matchers import MATCHERS, Features, Matcher, make_matcher
+from .robust import fit_homography
 
 MODELS = ("frame", "line")
 MAX_SCALE_CHANGE = 0.2  # of the logged height; see `Calibration.warnings`
@@ -58,7 +60,9 @@ class CalibrationConfig:
     threshold in ground metres (turned into pixels by the logged height), which keeps roofs
     (a few metres of parallax between lines) out of the ground-plane inliers. The heading
     prior of 15° is weak against hundreds of matches but keeps a frame with few matches
-    from spinning; pitch and roll have a still weaker 30° prior toward the log.
+    from spinning; pitch and roll have a still weaker 30° prior toward the log. `engine`
+    names the keypoint engine photos are matched with (`keyregion.matchers.MATCHERS`), at
+    most `max_features` per photo and seeded by `seed` where it draws random numbers.
     """
 
     min_overlap: float = 0.1
@@ -73,11 +77,20 @@ class CalibrationConfig:
     f_scale_m: float = 1.0
     models: tuple[str, ...] = MODELS
     seed: int = 0
+    engine: str = "sift"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.models) - set(MODELS))
         if unknown or not self.models:
             raise InputError(f"self-calibration models {unknown or '()'}: choose from {', '.join(MODELS)}")
+        if self.engine not in MATCHERS:
+            raise InputError(f"self-calibration matches photos with a keypoint engine, not {self.engine!r}: "
+                             f"choose one of {', '.join(sorted(MATCHERS))}")
+
+    def matcher(self) -> Matcher:
+        """The engine photos are matched with, its random draws (SIFT's FLANN trees) seeded by `seed`."""
+        seed = {"seed": self.seed} if "seed" in MATCHERS[self.engine].options() else {}
+        return make_matcher(self.engine, **seed)
 
 
 @dataclass(frozen=True)
@@ -349,19 +362,18 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
 
 # -- images → matches ---------------------------------------------------------------------------
 
-def match_pair(matcher: SiftMatcher, fa: Features, fb: Features, a: int, b: int, ransac_px: float,
+def match_pair(matcher: Matcher, fa: Features, fb: Features, a: int, b: int, ransac_px: float,
                config: CalibrationConfig) -> PairMatches | None:
-    """Ratio-test matches between two frames' features, kept when a seeded RANSAC homography
+    """The engine's matches between two frames' features, kept when a seeded RANSAC homography
     finds `min_inliers` (the strongest `max_matches_per_pair` inliers, in a fixed order)."""
     idx = matcher.match(fa, fb)
     if len(idx) < config.min_inliers:
         return None
     src, dst = fa.keypoints[idx[:, 0]], fb.keypoints[idx[:, 1]]
-    cv2.setRNGSeed(config.seed)
-    hom, mask = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000)
+    hom, mask = fit_homography(src, dst, ransac_px, config.seed, max_iters=5000, confidence=0.995, method="ransac")
     if hom is None or int(mask.sum()) < config.min_inliers:
         return None
-    keep = np.flatnonzero(mask.ravel())
+    keep = np.flatnonzero(mask)
     strength = np.minimum(fa.scores[idx[keep, 0]], fb.scores[idx[keep, 1]])
     keep = np.sort(keep[np.argsort(-strength, kind="stable")[:config.max_matches_per_pair]])
     return PairMatches(a, b, src[keep].astype(float), dst[keep].astype(float))
@@ -371,9 +383,10 @@ def match_frames(flight: Flight, rows: Sequence[TelemetryRow], pairs: Sequence[t
                  config: CalibrationConfig = CalibrationConfig()) -> list[PairMatches]:
     """Match the given pairs of frames (`rows[k]` is frame k of a pair); the RANSAC threshold
     is `ransac_m` at the lower of the two logged heights."""
-    matcher = SiftMatcher(SiftConfig(nfeatures=config.max_features, seed=config.seed))
+    matcher = config.matcher()
     needed = sorted({k for pair in pairs for k in pair})
-    features = {k: matcher.extract(flight.read_frame(rows[k].frame)) for k in needed}
+    features = {k: matcher.extract_turned(flight.read_frame(rows[k].frame), matcher.frame_rotations_deg,
+                                          config.max_features) for k in needed}
     px = lambda a, b: max(config.ransac_m * flight.camera.fx / min(rows[a].alt_m, rows[b].alt_m), 1.0)
     found = (match_pair(matcher, features[a], features[b], a, b, px(a, b), config) for a, b in pairs)
     return [m for m in found if m is not None]

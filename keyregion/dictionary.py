@@ -27,10 +27,9 @@ from jsonschema import Draft202012Validator, ValidationError
 from scipy.spatial import cKDTree
 from shapely.geometry import MultiPoint, Point, Polygon
 
-from .encoders.omni import FORMAT as ENCODER_FORMAT
-from .encoders.omni import VERSION as ENCODER_VERSION
 from .errors import InputError
 from .fileio import atomic_open
+from .formats import ENCODER_FORMAT, ENCODER_VERSION
 from .geo import LocalFrame
 
 FORMAT = "keyregion-identity-dictionary"

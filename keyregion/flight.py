@@ -16,11 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-import shutil
-import tempfile
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -29,6 +25,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .errors import InputError
+from .fileio import read_csv_rows
 
 TELEMETRY_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "roll_deg", "pitch_deg")
 TRUTH_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg")
@@ -139,27 +136,24 @@ def _read_rows(path: Path, record: type, required: Sequence[str]) -> Iterator:
     """Parse a CSV into records, naming the file and line of the first bad value."""
     if not path.is_file():
         raise FlightError(f"{path}: missing; a flight folder needs it (see the README's flight folder format)")
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in required if c not in (reader.fieldnames or [])]
-        if missing:
-            raise FlightError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(f.name for f in fields(record))}")
-        for line, raw in enumerate(reader, start=2):
-            values = {}
-            for f in fields(record):
-                text = (raw.get(f.name) or "").strip()
-                if not text:
-                    if f.name in required:
-                        raise FlightError(f"{path}:{line}: empty '{f.name}'")
-                    values[f.name] = None
-                    continue
-                try:
-                    values[f.name] = int(text) if f.name == "frame" else float(text)
-                except ValueError:
-                    raise FlightError(f"{path}:{line}: '{f.name}' is not a number: {text!r}") from None
-                if f.name != "frame" and not math.isfinite(values[f.name]):
-                    raise FlightError(f"{path}:{line}: '{f.name}' is not finite: {text!r}")
-            yield record(**values)
+    names = [f.name for f in fields(record)]
+    # encoding None, the locale's: the one write_rows writes these files in
+    for line, raw in read_csv_rows(path, required, names, error=FlightError, encoding=None):
+        values = {}
+        for name in names:
+            text = raw.get(name, "").strip()
+            if not text:
+                if name in required:
+                    raise FlightError(f"{path}:{line}: empty '{name}'")
+                values[name] = None
+                continue
+            try:
+                values[name] = int(text) if name == "frame" else float(text)
+            except ValueError:
+                raise FlightError(f"{path}:{line}: '{name}' is not a number: {text!r}") from None
+            if name != "frame" and not math.isfinite(values[name]):
+                raise FlightError(f"{path}:{line}: '{name}' is not finite: {text!r}")
+        yield record(**values)
 
 
 def _format(value: float | int | None, column: str) -> str:
@@ -189,28 +183,6 @@ def write_frame(root: Path, frame: int, image_rgb: np.ndarray, jpeg_quality: int
                      [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise OSError(f"could not write frame {frame} under {root}")
-
-
-@contextmanager
-def atomic_folder(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
-    """Build a folder beside `out` and swap it in only when complete, so a failure loses nothing."""
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists; choose another path or pass --overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        yield tmp
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
 
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")

@@ -1,7 +1,7 @@
 """Frame georeferencing for kr-map: each frame's pixels → metres on the ground.
 
 Two sources, one result. With a reference map (`--georef keypoints`, the paper's way) the
-frame is registered to the map by the keypoint engine of `registration.py` and the
+frame is registered to the map by a keypoint engine (`registration.py`) and the
 frame→map homography is carried on into the mapping's local metric frame; without one
 (`--georef telemetry`) the pinhole camera model is posed from the logged GPS, height,
 heading and attitude. Either way a frame becomes a `FrameGeoref`: one 3×3 homography from
@@ -23,7 +23,7 @@ from .camera import Intrinsics, Pose, apply_homography, image_to_ground_homograp
 from .errors import InputError
 from .flight import Flight, TelemetryRow
 from .geo import LocalFrame, ReferenceMap
-from .registration import MapIndex, Registrar, Registration, Tracker, frame_to_map_points
+from .registration import Registrar, Registration, Tracker, frame_to_map_points, make_registrar
 
 GEOREF_METHODS = ("keypoints", "telemetry")
 
@@ -109,7 +109,7 @@ class Georeferencer:
     The telemetry way poses each camera from its row, refined by a `calibration` where one
     was made (`calibration.py`: the unlogged camera attitude, from overlapping frames).
     The keypoint way tracks: each frame is searched around the last registered one (see
-    `Registrar.register`), with a cold start over the whole map first and after a loss; the
+    `IndexRegistrar.register`), with a cold start over the whole map first and after a loss; the
     frame's ground resolution comes from the logged height where there is one (a barometer
     works without GPS) and is otherwise searched over the registrar's scale pyramid.
     """
@@ -122,15 +122,16 @@ class Georeferencer:
         if method == "keypoints" and (ref_map is None or registrar is None):
             raise InputError("--georef keypoints needs a reference map (--map MAP); "
                              "without one use --georef telemetry")
+        if registrar is not None and registrar.needs_prior:
+            raise InputError("--georef keypoints starts cold (there is no prior position): use an indexed engine")
         self.method, self.camera, self.frame = method, camera, frame
         self.ref_map, self.calibration = ref_map, calibration
         self._tracker = Tracker(registrar) if registrar is not None else None
 
     @classmethod
-    def keypoints(cls, camera: Intrinsics, ref_map: ReferenceMap, index: MapIndex,
-                  registrar: Registrar | None = None) -> Georeferencer:
+    def keypoints(cls, camera: Intrinsics, ref_map: ReferenceMap, registrar: Registrar) -> Georeferencer:
         """Keypoint georeferencing in the map's own local frame."""
-        return cls("keypoints", camera, ref_map.frame, ref_map, registrar or Registrar(index))
+        return cls("keypoints", camera, ref_map.frame, ref_map, registrar)
 
     def __call__(self, row: TelemetryRow, image: np.ndarray | None = None) -> FrameGeoref:
         """Georeference one frame (the keypoint way needs its pixels)."""
@@ -142,15 +143,15 @@ class Georeferencer:
 
 def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | None = None,
                          index_path: str | Path | None = None, progress: bool = False,
-                         calibrate: CalibrationConfig | None = None) -> Georeferencer:
-    """The georeferencer kr-map uses for `flight`: keypoints against `ref_map` (its index loaded
-    from `index_path`, or built and saved there), or telemetry in a frame at the first GPS fix,
-    self-calibrated by `calibrate` where that is given and frames overlap."""
+                         calibrate: CalibrationConfig | None = None, engine: str = "sift") -> Georeferencer:
+    """The georeferencer kr-map uses for `flight`: keypoints of `engine` against `ref_map` (its
+    index loaded from `index_path`, or built and saved there), or telemetry in a frame at the
+    first GPS fix, self-calibrated by `calibrate` where that is given and frames overlap."""
     if method == "keypoints":
         if ref_map is None:
             raise InputError("--georef keypoints needs a reference map (--map MAP); without one use --georef telemetry")
-        return Georeferencer.keypoints(flight.camera, ref_map, MapIndex.open_or_build(ref_map, index_path,
-                                                                                       progress=progress))
+        return Georeferencer.keypoints(flight.camera, ref_map,
+                                       make_registrar(engine, ref_map, index=index_path, progress=progress))
     origin = next(((r.lat, r.lon) for r in flight.telemetry if r.lat is not None and r.lon is not None), None)
     if origin is None:
         raise InputError(f"{flight.root}: telemetry.csv has no GPS positions, which --georef telemetry needs; "

@@ -26,17 +26,10 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
-# Must be set before pymavlink.mavutil is imported: mavutil picks its wire protocol from the
-# environment at import time, and without MAVLINK20 it sends MAVLink 1 (0xFE) frames, whose
-# positions QGroundControl ignores (it shows the vehicle from a v1 HEARTBEAT but an empty map:
-# VNS report, finding 1). `common` holds every message sent here (GPS_INPUT included).
-os.environ["MAVLINK20"] = "1"
-os.environ["MAVLINK_DIALECT"] = "common"
-
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mav2
+from pymavlink.dialects.v20 import common as mav2  # message definitions only: no mavutil, no environment
 
 from .errors import InputError
 from .geo import LocalFrame
@@ -369,9 +362,27 @@ class MavlinkBridge:
                                mav2.MAV_STATE_ACTIVE)
 
 
+def _mavutil() -> ModuleType:
+    """pymavlink's mavutil, set up to speak MAVLink 2; called when a link opens, not on import.
+
+    mavutil picks its wire protocol from MAVLINK20 in the environment each time it sets a dialect
+    (on its own import, and on every connection given `dialect=`): without it, it sends MAVLink 1
+    (0xFE) frames, whose positions QGroundControl ignores (it shows the vehicle from a v1
+    HEARTBEAT but an empty map: VNS report, finding 1). `common` holds every message sent here
+    (GPS_INPUT included). Setting both here, not at import, leaves the process's environment
+    alone until a bridge is opened.
+    """
+    os.environ["MAVLINK20"] = "1"
+    os.environ["MAVLINK_DIALECT"] = "common"
+    from pymavlink import mavutil
+
+    return mavutil
+
+
 def _connect(endpoint: Endpoint, url: str, config: MavlinkConfig) -> Any:
     """Open the pymavlink link and make sure it speaks MAVLink 2."""
     kwargs: dict[str, Any] = {"baud": endpoint.baud} if endpoint.baud else {}
+    mavutil = _mavutil()
     try:
         if endpoint.device.startswith("udpout:"):  # pymavlink would drop every packet to an unknown host silently
             socket.getaddrinfo(endpoint.device.split(":")[1], None)
@@ -386,7 +397,7 @@ def _connect(endpoint: Endpoint, url: str, config: MavlinkConfig) -> Any:
     if conn.WIRE_PROTOCOL_VERSION != "2.0" or probe[0] != mav2.PROTOCOL_MARKER_V2:
         conn.close()
         raise RuntimeError(f"pymavlink opened {url!r} as MAVLink {conn.WIRE_PROTOCOL_VERSION}, not 2.0: "
-                           "import keyregion.mavlink before anything imports pymavlink.mavutil")
+                           "MAVLINK20 must stay set in the environment once a bridge has opened")
     return conn
 
 

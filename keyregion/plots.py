@@ -1,5 +1,8 @@
-"""Pictures people look at: detections on a frame, flight paths on a map, and the localization
-track and its error over time (PNG figures drawn off-screen with matplotlib's Agg canvas)."""
+"""Pictures people look at: detections on a frame, identities on the map, and the localization
+track and its error over time (PNG figures drawn off-screen with matplotlib's Agg canvas).
+
+A simulated flight's path picture is drawn by the simulator itself (`keyregion.sim.fly`), which
+sits below this layer."""
 
 from __future__ import annotations
 
@@ -48,19 +51,6 @@ def save_png(path: str | Path, image_rgb: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")
-
-
-def draw_path(map_rgb: np.ndarray, path_px: np.ndarray, footprints_px: Sequence[np.ndarray] = (),
-              colour: tuple[int, int, int] = (255, 40, 40)) -> np.ndarray:
-    """A copy of a map image with a flight path (pixel polyline) and some frame footprints on it."""
-    out = map_rgb.copy()
-    thick = max(2, round(min(out.shape[:2]) / 400))
-    for quad in footprints_px:
-        cv2.polylines(out, [np.round(quad).astype(np.int32)], True, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
-    cv2.polylines(out, [np.round(path_px).astype(np.int32)], False, colour, thick, cv2.LINE_AA)
-    start = tuple(int(v) for v in np.round(path_px[0]))
-    cv2.circle(out, start, 3 * thick, (40, 255, 40), -1, cv2.LINE_AA)
-    return out
 
 
 STATUS_COLOURS = {"lock": "#2ca02c", "coast": "#ff7f0e", "nofix": "#7f7f7f"}

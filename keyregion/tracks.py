@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .fileio import atomic_open, write_json
+from .fileio import atomic_open, read_csv_rows, write_json
 from .flight import TruthRow
 from .geo import ground_distance_m
 
@@ -115,19 +115,13 @@ def read_track_csv(path: str | Path) -> list[TrackPoint]:
     if not path.is_file():
         raise InputError(f"{path}: track CSV not found")
     points = []
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in _REQUIRED if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(TRACK_COLUMNS)}")
-        present = [c for c in TRACK_COLUMNS if c in reader.fieldnames]
-        for line, row in enumerate(reader, start=2):
-            values = {c: _parse(path, line, c, row[c] or "") for c in present}
-            if (values.get("lat") is None) != (values.get("lon") is None):
-                raise InputError(f"{path}:{line}: lat and lon must both be given or both be empty")
-            if values["status"] == "nofix" and values.get("lat") is not None:
-                raise InputError(f"{path}:{line}: a nofix row has no position; empty lat/lon or fix the status")
-            points.append(TrackPoint(**values))
+    for line, row in read_csv_rows(path, _REQUIRED, TRACK_COLUMNS):
+        values = {c: _parse(path, line, c, row[c]) for c in TRACK_COLUMNS if c in row}
+        if (values.get("lat") is None) != (values.get("lon") is None):
+            raise InputError(f"{path}:{line}: lat and lon must both be given or both be empty")
+        if values["status"] == "nofix" and values.get("lat") is not None:
+            raise InputError(f"{path}:{line}: a nofix row has no position; empty lat/lon or fix the status")
+        points.append(TrackPoint(**values))
     return points
 
 

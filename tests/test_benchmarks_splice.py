@@ -1,4 +1,6 @@
-"""benchmarks/run.py --only: regenerating one section of docs/BENCHMARKS.md leaves the others alone."""
+"""benchmarks/run.py --only: regenerating one section of docs/BENCHMARKS.md leaves the others alone.
+
+The page generator is checkout-only code (benchmarks/sections.py), loaded here from its file."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-RUN_PY = Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
+SECTIONS_PY = Path(__file__).resolve().parents[1] / "benchmarks" / "sections.py"
 
 OLD = """# Benchmarks
 
@@ -29,10 +31,10 @@ old localization table
 
 @pytest.fixture(scope="module")
 def splice():
-    spec = importlib.util.spec_from_file_location("benchmarks_run", RUN_PY)
+    spec = importlib.util.spec_from_file_location("benchmarks_sections", SECTIONS_PY)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module._splice
+    return module.splice
 
 
 def test_splicing_a_section_replaces_it_in_place_and_keeps_the_others_in_order(splice):

@@ -18,9 +18,11 @@ from keyregion.calibration import (
     flight_lines,
     footprint_overlap,
     level_from_overlaps,
+    match_pair,
     overlapping_pairs,
 )
 from keyregion.camera import Intrinsics, Pose, ground_to_image, image_to_ground
+from keyregion.errors import InputError
 from keyregion.flight import (
     TELEMETRY_COLUMNS,
     Flight,
@@ -31,6 +33,7 @@ from keyregion.flight import (
 )
 from keyregion.geo import LocalFrame
 from keyregion.georeference import Georeferencer, flight_georeferencer
+from tests.test_registration import _texture
 
 CAMERA = Intrinsics.from_fov(800, 450, 70.0)
 ORIGIN = LocalFrame(52.95, -1.327)
@@ -88,6 +91,19 @@ def test_footprints_overlap_by_their_shared_share():
     a = Pose(0.0, 0.0, 100.0, 0.0)
     assert footprint_overlap(CAMERA, a, a) == pytest.approx(1.0)
     assert footprint_overlap(CAMERA, a, replace(a, e=1000.0)) == 0.0
+
+
+def test_photos_are_matched_by_a_keypoint_engine_chosen_by_name():
+    config = CalibrationConfig(engine="sift", seed=3)
+    matcher = config.matcher()
+    assert matcher.name == "sift" and matcher.config.seed == 3  # its FLANN draws follow the config's seed
+    texture = _texture(320, seed=9)
+    fa, fb = (matcher.extract(image, config.max_features) for image in (texture[:200, :240], texture[30:230, 50:290]))
+    pair = match_pair(matcher, fa, fb, 0, 1, 2.0, config)
+    assert pair is not None and np.allclose(pair.uv_a - pair.uv_b, (50.0, 30.0), atol=2.0)  # the RANSAC threshold
+    for engine in ("loftr", "orb"):  # a pair engine has no features to match frame by frame
+        with pytest.raises(InputError, match="keypoint engine"):
+            CalibrationConfig(engine=engine)
 
 
 def test_self_calibration_brings_the_two_projections_of_a_point_together(synthetic):

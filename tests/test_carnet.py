@@ -64,7 +64,7 @@ def test_decode_puts_a_box_of_the_regressed_size_at_the_heatmap_peak():
 
 def test_load_carnet_names_a_missing_file_and_how_to_make_it(tmp_path):
     missing = tmp_path / "nowhere.pt"
-    with pytest.raises(InputError, match="nowhere.pt.*keyregion.detection.training"):
+    with pytest.raises(InputError, match="nowhere.pt.*keyregion.bench.training"):
         load_carnet(missing)
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from keyregion.cli.index import main
 from keyregion.geo import ReferenceMap
-from keyregion.registration import MapIndex
+from keyregion.mapindex import MapIndex
 
 
 def run(argv, capsys):

@@ -204,9 +204,8 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     assert datagrams and all(d[0] == 0xFD for d in datagrams)
     parser = mav2.MAVLink(None)
     names = {msg.get_type() for d in datagrams for msg in (parser.parse_buffer(d) or [])}
-    assert "HEARTBEAT" in names
-    if kr_located[0]["locked_frames"]:
-        assert "GLOBAL_POSITION_INT" in names
+    assert kr_located[0]["locked_frames"] > 0  # so the stream must carry positions
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= names
 
 
 @pytest.mark.parametrize("args, message", [
@@ -271,3 +270,15 @@ def test_kr_locate_levels_an_unlogged_camera_tilt_from_the_frames_own_overlaps(k
         assert code == 0, err
         errors[extra] = summary_of(out)["median_error_m"]
     assert errors[("--level-from-overlaps",)] < errors[()] / 2  # 15° at 35 m: ~12 m → ~3 m when measured
+
+
+def test_kr_locate_runs_the_built_in_detector_when_given_no_detections_file(kr_mapped, detect_flight, tmp_path):
+    # the detector's own flight (0.11 m/px, in CarNet's range); the dictionary is of another lot,
+    # so what is checked is that kr-locate detects cars itself and goes on to match them
+    track = tmp_path / "track.csv"
+    code, out, err = run(kr_locate, [detect_flight, "--dictionary", kr_mapped[2], "-o", track, "-q", "--json"])
+    assert code == 0, err
+    summary = summary_of(out)
+    assert summary["frames"] == len(read_rows(track)[1]) > 0
+    # a frame is encoded only when its detector found at least three cars in it
+    assert summary["stage_seconds"]["detect"] > 0 and "encode" in summary["stage_seconds"]

@@ -155,8 +155,13 @@ def test_bad_config_is_an_input_error(kwargs):
         FilterConfig(**kwargs)
 
 
-def test_gate_can_be_turned_off():
-    FilterConfig(gate_chi2=math.inf)
+@pytest.mark.parametrize("gate_chi2, accepted", [(FilterConfig().gate_chi2, False), (math.inf, True)])
+def test_gate_can_be_turned_off(gate_chi2, accepted):
+    f = TrackFilter(FilterConfig(gate_chi2=gate_chi2))
+    for t in (0.0, 1.0, 2.0):
+        f.step(t, Measurement(0.0, 0.0, 1.0))
+    state = f.step(3.0, Measurement(400.0, 0.0, 1.0))  # a jump no drone makes in a second
+    assert (state.e > 100.0) == accepted
 
 
 @pytest.mark.parametrize("args", [(0.0, 0.0, 0.0), (0.0, float("inf"), 1.0), (0.0, 0.0, -1.0)])

@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from keyregion.flight import TELEMETRY_COLUMNS, TRUTH_COLUMNS, Flight, FlightError, atomic_folder
+from keyregion.fileio import atomic_folder
+from keyregion.flight import TELEMETRY_COLUMNS, TRUTH_COLUMNS, Flight, FlightError, read_truth
 
 
 def test_simulated_flight_follows_the_flight_folder_contract(small_flight):
@@ -52,6 +53,24 @@ def test_bad_telemetry_value_names_file_and_line(small_flight, tmp_path):
     (copy / "telemetry.csv").write_text("\n".join(lines) + "\n")
     with pytest.raises(FlightError, match=r"telemetry.csv:4: 'alt_m' is not a number"):
         Flight.open(copy)
+
+
+def test_telemetry_without_a_required_column_names_the_file_and_the_contract(small_flight, tmp_path):
+    (tmp_path / "flight.json").write_text((small_flight / "flight.json").read_text())
+    (tmp_path / "telemetry.csv").write_text("frame,lat\n0,1\n")
+    expected = ",".join(TELEMETRY_COLUMNS)
+    with pytest.raises(FlightError, match=rf"telemetry.csv: missing column\(s\) time_s; expected {expected}$"):
+        Flight.open(tmp_path)
+
+
+def test_truth_rows_read_short_rows_as_empty_optional_values(tmp_path):
+    path = tmp_path / "truth.csv"
+    path.write_text(",".join(TRUTH_COLUMNS) + ",roll_deg,pitch_deg\n0,0.5,40.0,-83.0,60.0,90.0\n")
+    (row,) = read_truth(path)
+    assert (row.frame, row.time_s, row.heading_deg, row.roll_deg, row.pitch_deg) == (0, 0.5, 90.0, None, None)
+    path.write_text(",".join(TRUTH_COLUMNS) + "\n0,0.5,40.0,-83.0,,90.0\n")
+    with pytest.raises(FlightError, match=r"truth.csv:2: empty 'alt_m'"):
+        read_truth(path)
 
 
 def test_not_a_flight_folder_says_how_to_make_one(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,7 +17,9 @@ from keyregion.flight import Flight, TelemetryRow
 from keyregion.geo import LocalFrame, ReferenceMap
 from keyregion.georeference import (Georeferencer, box_corners, flight_georeferencer,
                                     from_registration, from_telemetry, project_box, telemetry_pose)
+from keyregion.mapindex import MapIndex
 from keyregion.registration import Registration
+from tests.test_registration import _map, _texture
 
 ORIGIN = LocalFrame(40.0471, -83.1287)
 CAMERA = Intrinsics.from_fov(640, 480, 70.0)
@@ -151,6 +154,17 @@ def test_keypoint_georeferencing_without_a_map_is_an_input_error():
         flight_georeferencer("keypoints", _flight([row_at(0.0, 0.0)]))
     with pytest.raises(InputError, match="needs a reference map"):
         Georeferencer("keypoints", CAMERA, ORIGIN)
+
+
+def test_keypoint_georeferencing_picks_its_engine_by_name(tmp_path):
+    ref_map = _map(_texture(256, seed=2))
+    flight = _flight([row_at(0.0, 0.0)])
+    georef = flight_georeferencer("keypoints", flight, ref_map, tmp_path / "index.npz", engine="sift")
+    assert georef.method == "keypoints" and MapIndex.load(tmp_path / "index.npz", ref_map).engine == "sift"
+    with pytest.raises(InputError, match="unknown engine"):
+        flight_georeferencer("keypoints", flight, ref_map, engine="orb")
+    with pytest.raises(InputError, match="starts cold"):  # a dense matcher's registrar needs a prior
+        Georeferencer("keypoints", CAMERA, ORIGIN, ref_map, SimpleNamespace(needs_prior=True))
 
 
 def test_an_unknown_georeferencing_method_is_an_input_error():

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from keyregion.camera import Pose, rotation_enu_from_camera
 from keyregion.errors import InputError
 from keyregion.flight import Flight, TelemetryRow
-from keyregion.importers import camera_attitude, import_photos, read_srt, resample
+from keyregion.importers import TelemetryError, camera_attitude, import_photos, read_srt, read_telemetry_csv, resample
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -276,6 +276,25 @@ def test_csv_telemetry_with_a_missing_column_or_bad_value_exits_2(tmp_path, caps
     assert not (tmp_path / "f").exists()
 
 
+def test_csv_telemetry_reads_a_bom_short_rows_and_extra_columns(tmp_path):
+    log = tmp_path / "log.csv"
+    log.write_text("\ufefftime_s,lat,lon,alt_m,heading_deg,roll_deg,note\n0,10,20,50,359,,a\n1,10.1,20.2\n",
+                   encoding="utf-8")
+    telemetry = read_telemetry_csv(log)
+    assert telemetry.source == "csv:log.csv" and telemetry.warnings == ()
+    first, second = telemetry.samples
+    assert (first.frame, first.heading_deg, first.roll_deg, first.pitch_deg) == (0, 359.0, None, None)
+    assert (second.frame, second.time_s, second.lon, second.alt_m) == (1, 1.0, 20.2, None)
+    log.write_text("time_s,lat,lon,alt_m,heading_deg\n ,1,2,3,4\n")
+    with pytest.raises(TelemetryError, match=r"log\.csv line 2: empty time_s$"):
+        read_telemetry_csv(log)
+    log.write_text("time_s,lat,lon,alt_m,heading_deg\n")
+    with pytest.raises(TelemetryError, match=r"log\.csv: no telemetry rows$"):
+        read_telemetry_csv(log)
+    with pytest.raises(InputError, match=r"nope\.csv: cannot be read"):
+        read_telemetry_csv(tmp_path / "nope.csv")
+
+
 def test_existing_output_is_refused_without_overwrite(tmp_path, capsys):
     video = make_video(tmp_path / "v.avi", frames=3)
     (tmp_path / "f").mkdir()
@@ -337,6 +356,16 @@ def test_real_uas_columbus_params_import(tmp_path, capsys):
     assert (first.lat, first.lon) == pytest.approx((40.01384017411473, -83.00588068689791), abs=1e-7)
     assert (first.alt_m, first.heading_deg) == (92.0, 75.0)
     assert "Missing" in flight.notes and any("001000" in w for w in summary_of(out)["warnings"])
+
+
+def test_the_public_names_stay_importable_from_the_package():
+    import keyregion.importers as importers
+    for name in ("import_photos", "import_video", "import_params", "read_srt", "read_telemetry_csv", "resample",
+                 "read_photo", "read_params", "xmp_values", "photo_camera", "photo_attitude", "lens_camera",
+                 "scaled_camera", "camera_attitude", "FrameWriter", "ImportSummary", "Telemetry", "TelemetryError",
+                 "Photo", "DEFAULT_HFOV_DEG", "SENSOR_WIDTH_MM", "CSV_COLUMNS", "CSV_OPTIONAL"):
+        assert name in importers.__all__ and hasattr(importers, name), name
+    assert issubclass(importers.TelemetryError, InputError)
 
 
 def test_input_errors_are_input_errors():

@@ -11,7 +11,7 @@ from cli.locate import main as locate_main
 from keyregion.errors import InputError
 from keyregion.matchers import PAIR_MATCHERS, PairMatcher, Preprocess, SiftConfig, SiftMatcher, make_matcher
 from keyregion.matchers import loftr as loftr_module
-from keyregion.registration import COLD_START_HELP, RegistrarConfig, Tracker, WindowRegistrar
+from keyregion.registration import COLD_START_HELP, RegistrarConfig, Tracker, WindowRegistrar, make_registrar
 from tests.test_cli_map_locate import one_line, run
 from tests.test_registration import MAP_GSD, _corner_error, _map, _texture, _true_homography, _warp
 
@@ -62,6 +62,15 @@ def test_kr_locate_loftr_without_a_prior_says_it_needs_init(random_checkpoint, s
     code, _, err = run(locate_main, [small_flight, "--mode", "loftr", "--weights", random_checkpoint,
                                      "--map", small_world / "map.tif", "-o", tmp_path / "t.csv", "-q"])
     assert code == 2 and "--init" in one_line(err)
+
+
+def test_make_registrar_gives_loftr_a_window_registrar_that_needs_a_prior(random_checkpoint, tmp_path):
+    ref_map = _map(_texture(192, seed=3))
+    registrar = make_registrar("loftr", ref_map, index=tmp_path / "unused.npz",
+                               options={"weights": str(random_checkpoint)}, config=RegistrarConfig(track_margin_px=60))
+    assert isinstance(registrar, WindowRegistrar) and registrar.needs_prior
+    assert registrar.config.track_margin_px == 60 and not (tmp_path / "unused.npz").exists()  # nothing to index
+    assert registrar.register(_texture(192, seed=4)[:120, :160]).reason == COLD_START_HELP
 
 
 def test_a_file_that_is_not_a_loftr_checkpoint_is_refused(tmp_path):

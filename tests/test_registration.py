@@ -14,9 +14,10 @@ from scipy.spatial import cKDTree
 from keyregion.camera import Intrinsics, Pose, ground_to_image
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
+from keyregion.mapindex import IndexConfig, MapIndex
 from keyregion.matchers import MATCHERS, Features, SiftMatcher, make_matcher, radius_nms
-from keyregion.registration import (IndexConfig, MapIndex, Registrar, RegistrarConfig, Registration,
-                                    camera_position, frame_center, frame_to_map_points)
+from keyregion.registration import (IndexRegistrar, RegistrarConfig, Registration, Tracker, camera_position,
+                                    frame_center, frame_to_map_points, make_registrar, registrar_engines)
 
 MAP_GSD = 0.5
 FRAME_W, FRAME_H = 320, 240
@@ -88,7 +89,7 @@ def _corner_error(reg, hom_true) -> float:
 def test_known_homography_is_recovered_at_cold_start(world, frame):
     _, _, matcher, index = world
     image, hom = frame
-    reg = Registrar(index, matcher).register(image, frame_gsd_m=0.9 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher).register(image, frame_gsd_m=0.9 * MAP_GSD)
     assert reg.ok, reg.reason
     assert reg.mode == "cold" and reg.inliers >= 50
     assert _corner_error(reg, hom) < 1.0
@@ -100,7 +101,7 @@ def test_known_homography_is_recovered_at_cold_start(world, frame):
 def test_registration_is_deterministic(world, frame):
     _, _, matcher, index = world
     image, _ = frame
-    registrar = Registrar(index, matcher)
+    registrar = IndexRegistrar(index, matcher)
     a, b = (registrar.register(image, frame_gsd_m=0.9 * MAP_GSD) for _ in range(2))
     assert np.array_equal(a.homography, b.homography) and a.inliers == b.inliers
 
@@ -109,7 +110,7 @@ def test_a_frame_coarser_than_the_map_uses_the_coarse_level(world):
     image, ref_map, matcher, _ = world
     index = MapIndex.build(ref_map, matcher, replace(INDEX, levels=2))
     hom = _true_homography((384.0, 384.0), angle_deg=-20.0, scale=1.8)
-    reg = Registrar(index, matcher).register(_warp(image, hom), frame_gsd_m=1.8 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher).register(_warp(image, hom), frame_gsd_m=1.8 * MAP_GSD)
     assert reg.ok and reg.level == 1, reg.reason
     assert _corner_error(reg, hom) < 2.0
 
@@ -117,7 +118,8 @@ def test_a_frame_coarser_than_the_map_uses_the_coarse_level(world):
 def test_rotation_sweep_maps_keypoints_back_to_the_frame(world, frame):
     _, _, matcher, index = world
     image, hom = frame
-    reg = Registrar(index, matcher, RegistrarConfig(rotations_deg=(90, 180, 270))).register(image, None, 0.9 * MAP_GSD)
+    registrar = IndexRegistrar(index, matcher, RegistrarConfig(rotations_deg=(90, 180, 270)))
+    reg = registrar.register(image, None, 0.9 * MAP_GSD)
     assert reg.ok, reg.reason
     assert _corner_error(reg, hom) < 1.0
 
@@ -144,7 +146,7 @@ def test_camera_position_undoes_attitude():
 def test_unknown_frame_scale_uses_the_pyramid(world, frame):
     _, _, matcher, index = world
     image, hom = frame
-    reg = Registrar(index, matcher).register(image)
+    reg = IndexRegistrar(index, matcher).register(image)
     assert reg.ok, reg.reason
     assert _corner_error(reg, hom) < 1.0
 
@@ -163,7 +165,7 @@ def test_tracking_matches_only_the_window_around_the_prior(world, frame):
     spy = Spy.__new__(Spy)
     spy.__dict__.update(index.__dict__)
     prior = (455.0, 320.0)
-    reg = Registrar(spy, matcher, RegistrarConfig(track_margin_px=60)).register(image, prior, 0.9 * MAP_GSD)
+    reg = IndexRegistrar(spy, matcher, RegistrarConfig(track_margin_px=60)).register(image, prior, 0.9 * MAP_GSD)
     assert reg.ok and reg.mode == "track", reg.reason
     assert _corner_error(reg, hom) < 1.0
     assert len(calls) == 1
@@ -183,7 +185,7 @@ def test_a_frame_that_is_not_the_map_is_rejected_with_a_reason(world, kind):
     rng = np.random.default_rng(1)
     image = (rng.integers(0, 256, (FRAME_H, FRAME_W, 3)).astype(np.uint8) if kind == "noise"
              else np.full((FRAME_H, FRAME_W, 3), 128, np.uint8))
-    reg = Registrar(index, matcher).register(image, frame_gsd_m=0.9 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher).register(image, frame_gsd_m=0.9 * MAP_GSD)
     assert not reg.ok and reg.reason and reg.homography is None
     with pytest.raises(ValueError, match="not registered"):
         frame_center(reg)
@@ -193,11 +195,11 @@ def test_similarity_stands_in_when_a_homography_is_not_pinned(world):
     image, _, matcher, index = world
     hom = _true_homography((400.0, 380.0), angle_deg=-60.0, scale=0.9, perspective=(0.0, 0.0))
     config = RegistrarConfig(min_inliers=100_000)  # no homography can pass
-    reg = Registrar(index, matcher, config).register(_warp(image, hom), frame_gsd_m=0.9 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher, config).register(_warp(image, hom), frame_gsd_m=0.9 * MAP_GSD)
     assert reg.ok and reg.model == "similarity", reg.reason
     assert _corner_error(reg, hom) < 1.0
     strict = replace(config, min_similarity_inliers=0)
-    reg = Registrar(index, matcher, strict).register(_warp(image, hom), frame_gsd_m=0.9 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher, strict).register(_warp(image, hom), frame_gsd_m=0.9 * MAP_GSD)
     assert not reg.ok and "< 100000" in reg.reason
 
 
@@ -207,14 +209,14 @@ def test_inliers_bunched_in_a_corner_are_not_a_lock(world, frame):
     image, _ = frame
     patched = np.random.default_rng(2).integers(0, 256, image.shape).astype(np.uint8)
     patched[:90, :90] = image[:90, :90]
-    reg = Registrar(index, matcher).register(patched, frame_gsd_m=0.9 * MAP_GSD)
+    reg = IndexRegistrar(index, matcher).register(patched, frame_gsd_m=0.9 * MAP_GSD)
     assert not reg.ok and "span" in reg.reason and reg.inliers >= 12, reg
 
 
 def test_a_footprint_that_is_not_a_camera_view_fails_the_sanity_check(world, frame):
     _, _, matcher, index = world
     image, _ = frame
-    reg = Registrar(index, matcher).register(image, frame_gsd_m=0.3 * MAP_GSD)  # claims 3x too fine a GSD
+    reg = IndexRegistrar(index, matcher).register(image, frame_gsd_m=0.3 * MAP_GSD)  # claims 3x too fine a GSD
     assert not reg.ok and "scale" in reg.reason
 
 
@@ -222,13 +224,35 @@ def test_track_follows_a_sequence(world):
     image, _, matcher, index = world
     centers = [(300.0 + 25 * i, 350.0 + 10 * i) for i in range(3)]
     frames = [(_warp(image, _true_homography(c, 10.0 * i, 0.9)), 0.9 * MAP_GSD) for i, c in enumerate(centers)]
-    registrar = Registrar(index, matcher, RegistrarConfig(track_margin_px=40))
-    regs = list(registrar.track(frames))
+    registrar = IndexRegistrar(index, matcher, RegistrarConfig(track_margin_px=40))
+    tracker = Tracker(registrar)
+    regs = [tracker(frame, gsd) for frame, gsd in frames]
     assert [r.mode for r in regs] == ["cold", "track", "track"]
     for reg, c in zip(regs, centers):
         assert reg.ok and np.allclose(frame_center(reg), c, atol=0.5)
     by_point = registrar.register(frames[1][0], tuple(frame_center(regs[0])), frames[1][1])
     assert by_point.ok and regs[1].map_features < by_point.map_features  # the heading narrows the window
+
+
+def test_make_registrar_picks_an_indexed_registrar_by_engine_name(world, frame, tmp_path):
+    image, ref_map, matcher, index = world
+    assert {"sift", "xfeat", "loftr"} <= set(registrar_engines()) and "loftr" not in registrar_engines(indexed_only=True)
+    path = tmp_path / "index.npz"
+    built = make_registrar("sift", ref_map, index=path)  # built and saved there
+    assert isinstance(built, IndexRegistrar) and not built.needs_prior and path.is_file()
+    reopened = make_registrar("sift", ref_map, index=path, config=RegistrarConfig(track_margin_px=60))
+    assert len(reopened.index) == len(built.index) and reopened.config.track_margin_px == 60
+    given = make_registrar("sift", ref_map, index=index)
+    assert given.index is index
+    reg = given.register(frame[0], frame_gsd_m=0.9 * MAP_GSD)
+    expected = IndexRegistrar(index, matcher).register(frame[0], frame_gsd_m=0.9 * MAP_GSD)
+    assert reg.ok and np.array_equal(reg.homography, expected.homography) and reg.inliers == expected.inliers
+    with pytest.raises(InputError, match="unknown engine"):
+        make_registrar("orb", ref_map)
+    with pytest.raises(InputError, match="built with sift"):
+        make_registrar("xfeat", ref_map, index=index)
+    with pytest.raises(InputError, match="another map"):
+        make_registrar("sift", _map(image[:700]), index=index)
 
 
 def test_index_round_trip_and_stale_index_is_refused(world, tmp_path):

@@ -98,6 +98,12 @@ def test_track_csv_reads_the_contract_columns_alone(tmp_path):
     assert read_track_csv(path) == [TrackPoint(3, 1.5, "lock", 40.1, -83.2, 50.0, None, 7, 5, 2.5)]
 
 
+def test_track_csv_reads_missing_trailing_cells_as_empty_and_ignores_extra_ones(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("frame,time_s,status,lat,lon,matches\n0,1.5,nofix\n1,2.0,lock,40.1,-83.2,4,surplus\n")
+    assert read_track_csv(path) == [TrackPoint(0, 1.5, "nofix"), TrackPoint(1, 2.0, "lock", 40.1, -83.2, matches=4)]
+
+
 @pytest.mark.parametrize("row, message", [
     ("1,0.5,abc,-83.2,,,lock,0,0,", "'lat' is not a number"),
     ("1,0.5,40.1,-83.2,,,locked,0,0,", "status 'locked'"),

@@ -63,7 +63,7 @@ def larger_map(src: Path, out: Path) -> Path:
 
 def index_for(ref_map, engine: str, path: Path, **options):
     from ..matchers import make_matcher
-    from ..registration import MapIndex
+    from ..mapindex import MapIndex
 
     return MapIndex.open_or_build(ref_map, path, make_matcher(engine, **options))
 
@@ -71,24 +71,26 @@ def index_for(ref_map, engine: str, path: Path, **options):
 def track(flight, ref_map, index) -> Run:
     """kr-locate --mode ENGINE over `flight`: the filter and tracker as the command runs them."""
     from ..localization import KeypointLocalizer, locate_flight, stage_seconds
+    from ..registration import IndexRegistrar
     from ..tracks import track_summary, with_errors
 
     start = time.perf_counter()
-    results = list(locate_flight(flight, KeypointLocalizer(ref_map, index, flight.camera), progress=False))
+    results = list(locate_flight(flight, KeypointLocalizer(ref_map, IndexRegistrar(index), flight.camera),
+                                 progress=False))
     seconds = time.perf_counter() - start
     summary = track_summary(with_errors([r.point for r in results], flight.truth()))
     return Run(len(results), summary["lock_rate"], summary.get("mean_error_m", math.nan),
-               stage_seconds([r.fix for r in results])["register"], len(results) / seconds)
+               stage_seconds(results)["register"], len(results) / seconds)
 
 
 def cold_starts(flight, ref_map, index, frames: list[int]) -> tuple[int, int, float]:
     """(true locks, wrong locks, median seconds) of frames registered with no prior at all: no
     position, heading or scale (the barometer is not read; the registrar's scale pyramid runs)."""
     from ..geo import ground_distance_m
-    from ..registration import Registrar, camera_position
+    from ..registration import IndexRegistrar, camera_position
 
     truth = {row.frame: row for row in flight.truth()}
-    registrar, good, wrong, times = Registrar(index), 0, 0, []
+    registrar, good, wrong, times = IndexRegistrar(index), 0, 0, []
     for frame in frames:
         reg = registrar.register(flight.read_frame(frame))
         times.append(reg.seconds)

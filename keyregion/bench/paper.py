@@ -187,7 +187,7 @@ def table3(setup: Setup, steps: Steps) -> Table:
     """Key-region vs SIFT (dense and thinned map index) vs XFeat under blur, at 300 ft."""
     from ..dictionary import IdentityDictionary
     from ..localization import LocateConfig
-    from ..registration import MapIndex
+    from ..mapindex import MapIndex
 
     default_p = ("--prob-threshold", str(LocateConfig().prob_threshold))  # as Table 2 names its default row
     thin, xfeat = setup.work / "map_index_thin.npz", setup.work / "map_index_xfeat.npz"

@@ -1,20 +1,20 @@
 """The real-data checks of `kr-eval real`: one named entry each in CHECKS, so adding a check is one line.
 
-A check names the folder it needs under the data root (`../shared/data/real` beside the
-repository, or $KEYREGION_DATA); a missing folder skips the check with a line saying so.
+A check names the folder it needs under the data root (the `kr-data` cache, or $KEYREGION_DATA);
+a missing folder skips the check with a line saying how to fetch it.
 Everything here is evaluation only: nothing is trained on these data sets.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..datasets import default_data_root
 from .columbus import columbus_localization
 from .ilkeston import ilkeston_section
-from .runner import REPO, Steps
+from .runner import Steps
 from .satellite import satellite_pairs_section
 from .tables import Column, Table
 
@@ -22,7 +22,8 @@ Section = list  # Tables and/or Markdown lines, in page order
 
 
 def default_data() -> Path:
-    return Path(os.environ.get("KEYREGION_DATA") or REPO.parent / "shared" / "data" / "real")
+    """Where the checks read their sets: the kr-data cache, where `kr-data fetch NAME` puts them."""
+    return default_data_root()
 
 
 @dataclass(frozen=True)
@@ -87,9 +88,10 @@ def run_checks(data: Path, work: Path, names: list[str], steps: Steps,
             continue
         folder = data / check.folder
         if not folder.is_dir():
-            parts += [f"(`{check.name}`: skipped, no data folder `{folder}` on this machine.)", ""]
+            fetch = f"kr-data fetch {check.folder}" + ("" if data == default_data_root() else f" --dest {data}")
+            parts += [f"(`{check.name}`: skipped, no data folder `{folder}` on this machine; `{fetch}` gets it.)", ""]
             status[check.name] = "skipped: no data folder"
-            steps.echo(f"{check.name}: skipped, {folder} not found")
+            steps.echo(f"{check.name}: skipped, {folder} not found ({fetch} gets it)")
             continue
         with steps.step(f"{check.name}"):
             work_dir = work / check.name

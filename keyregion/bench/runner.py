@@ -1,5 +1,7 @@
-"""What every benchmark shares: the machine it ran on, the console scripts it runs, step timing
-and the splicing of regenerated sections into docs/BENCHMARKS.md."""
+"""What every benchmark shares: the machine it ran on, the console scripts it runs and step timing.
+
+Nothing here knows where a checkout is: every path comes in as an argument, so `kr-eval` runs
+from any install."""
 
 from __future__ import annotations
 
@@ -13,12 +15,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from ..errors import InputError
-
-REPO = Path(__file__).resolve().parents[2]  # the checkout (editable install): docs/, benchmarks/ and ../shared
 
 
 def machine() -> str:
@@ -30,10 +27,6 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, Python {platform.python_version()}, {platform.system()}"
 
 
-def folder_mb(path: Path) -> float:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 1e6
-
-
 def kr(*args: str) -> dict:
     """Run a console script with --json and return its summary (a failure names the command and its error)."""
     exe = Path(sys.executable).with_name(args[0])
@@ -42,11 +35,6 @@ def kr(*args: str) -> dict:
         tail = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
         raise RuntimeError(f"{' '.join(args)} exited {done.returncode}: {tail}")
     return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def save_png(path: Path, rgb: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 class Steps:
@@ -79,16 +67,3 @@ def pick(names: str | None, known: list[str], what: str) -> list[str]:
         raise InputError(f"unknown {what} {', '.join(unknown) or repr(names)}; choose from {', '.join(known)}")
     return asked
 
-
-def splice(old: str, new_lines: list[str]) -> str:
-    """Replace the sections (## headings) that `new_lines` holds, keeping the others as they were."""
-    def blocks(text: str) -> list[str]:
-        out: list[str] = []
-        for line in text.splitlines():
-            if line.startswith("## ") or not out:
-                out.append("")
-            out[-1] += line + "\n"
-        return out
-    new_blocks = {b.splitlines()[0]: b for b in blocks("\n".join(new_lines) + "\n") if b.startswith("## ")}
-    kept = [new_blocks.pop(b.splitlines()[0], b) for b in blocks(old)]
-    return "".join(kept + list(new_blocks.values()))

@@ -77,7 +77,8 @@ def register(engine: str, options: dict, pair: Pair, scale: float | None = None)
     scale, or at `scale` (satellite px per UAV px) where it is given."""
     from ..geo import ReferenceMap
     from ..matchers import make_matcher
-    from ..registration import IndexConfig, MapIndex, Registrar, RegistrarConfig
+    from ..mapindex import IndexConfig, MapIndex
+    from ..registration import IndexRegistrar, RegistrarConfig
 
     sat = rgb(pair.satellite)
     ref_map = ReferenceMap.from_array(sat, Affine(pair.gsd_m or 0.5, 0, 0.0, 0, -(pair.gsd_m or 0.5), 0.0),
@@ -86,7 +87,8 @@ def register(engine: str, options: dict, pair: Pair, scale: float | None = None)
     start = time.perf_counter()
     index = MapIndex.build(ref_map, matcher, IndexConfig(tile_px=512))
     gsd = None if scale is None else scale * ref_map.gsd_m
-    reg = Registrar(index, matcher, RegistrarConfig(scale_pyramid=SCALES)).register(rgb(pair.uav), frame_gsd_m=gsd)
+    registrar = IndexRegistrar(index, matcher, RegistrarConfig(scale_pyramid=SCALES))
+    reg = registrar.register(rgb(pair.uav), frame_gsd_m=gsd)
     return reg, time.perf_counter() - start
 
 

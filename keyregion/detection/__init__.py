@@ -1,7 +1,7 @@
 """Car detection: every detector is a SAHI `DetectionModel` run through sliced inference.
 
-- `carnet.py`    the built-in learned car detector (weights ship in `weights/`)
-- `training.py`  how those weights are made, from the simulator alone
+- `carnet.py`    the built-in learned car detector (weights ship in `weights/`; how they are made,
+                 from the simulator alone, is developer code: `keyregion.bench.training`)
 - `builtin.py`   CarNet as a SAHI model
 - `backends.py`  picking a detector by name: builtin, or any backend SAHI supports
 - `sliced.py`    Detection records and sliced inference over a frame
@@ -12,7 +12,7 @@
 from .backends import DETECTORS, make_detection_model
 from .files import read_detections, write_detections
 from .sliced import Detection, SliceConfig, detect
-from .sources import FileDetections, ModelDetections
+from .sources import DetectorSpec, FileDetections, ModelDetections, detection_source
 
-__all__ = ["DETECTORS", "Detection", "FileDetections", "ModelDetections", "SliceConfig", "detect", "make_detection_model", "read_detections",
-           "write_detections"]
+__all__ = ["DETECTORS", "Detection", "DetectorSpec", "FileDetections", "ModelDetections", "SliceConfig", "detect", "make_detection_model", "detection_source",
+           "read_detections", "write_detections"]

@@ -5,7 +5,7 @@ body's axis-aligned box size (log pixels) and the sub-cell offset of its centre.
 no anchors to tune, so one model covers cars from ~18 px to ~200 px long at any heading.
 The backbone is depthwise-separable (a few hundred MMAC per 512² slice), so it runs inside
 SAHI sliced inference on a CPU. Weights are trained on simulator renders only, by
-`python -m keyregion.detection.training` (see `keyregion/detection/weights/carnet.json`).
+`python -m keyregion.bench.training` (see `keyregion/detection/weights/carnet.json`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from ..errors import InputError
 
 WEIGHTS_PATH = Path(__file__).with_name("weights") / "carnet.pt"
-TRAIN_COMMAND = "python -m keyregion.detection.training --seed 0 --out keyregion/detection/weights/carnet.pt"
+TRAIN_COMMAND = "python -m keyregion.bench.training --seed 0 --out keyregion/detection/weights/carnet.pt"
 STRIDE = 4          # heatmap cells per input pixel, each way
 MULTIPLE = 32       # input sides must be a multiple of the coarsest feature stride
 SIZE_PRIOR = 40.0   # initial box side (px) the size head predicts, a typical car length

@@ -7,12 +7,14 @@ callable: frame file name and pixels in, that frame's detections out.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from sahi.models.base import DetectionModel
 
 from ..errors import InputError
+from .backends import make_detection_model
 from .files import read_detections
 from .sliced import Detection, SliceConfig, detect
 
@@ -52,3 +54,27 @@ class FileDetections:
 
     def describe(self) -> dict:
         return {"name": "file", "path": str(self.path)}
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """Which detector to run and how to slice frames for it (`kr-detect`'s options as a record)."""
+
+    name: str = "builtin"
+    model_path: str | None = None
+    config_path: str | None = None
+    slicing: SliceConfig = field(default_factory=SliceConfig)
+
+    def build(self) -> ModelDetections:
+        """The ready model behind the sliced-inference callable (weights are loaded here)."""
+        model = make_detection_model(self.name, self.model_path, self.config_path, self.slicing.confidence)
+        return ModelDetections(model, self.slicing, self.name)
+
+
+def detection_source(frame_names: Sequence[str], detector: DetectorSpec | None = None,
+                     detections_path: str | Path | None = None) -> ModelDetections | FileDetections:
+    """A pipeline's detections: read from `detections_path` when given, else `detector` (the
+    built-in one by default) run on each frame."""
+    if detections_path is not None:
+        return FileDetections(detections_path, frame_names)
+    return (detector or DetectorSpec()).build()

@@ -28,12 +28,11 @@ from sklearn.decomposition import FastICA
 from sklearn.exceptions import ConvergenceWarning
 
 from ..errors import InputError
+from ..formats import ENCODER_FORMAT, ENCODER_VERSION
 from .colour import centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .vgg import TAPS, VGG11, load_vgg11, random_vgg11
 
-FORMAT = "keyregion-omni-modeler"
-VERSION = 1
 ASSIGNMENTS = ("soft", "hard")
 HALF_TURNS = ("both", "brighter-left", "none")
 ICA_MAX_ITER = 100  # FastICA may stop unconverged here: 50 and 200 iterations re-identified alike
@@ -226,7 +225,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError("the Omni-Modeler is not fitted: nothing to save")
         params = {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
                   if k != "backbone_weights"}
-        return {"format": FORMAT, "version": VERSION, "params": params,
+        return {"format": ENCODER_FORMAT, "version": ENCODER_VERSION, "params": params,
                 "backbone": {"name": "vgg11", "id": self.backbone.backbone_id,
                              "weights_sha256": self.backbone.weights_sha256},
                 "layers": {name: m.to_json() for name, m in self.layer_models_.items()}}
@@ -235,10 +234,10 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     def from_state(cls, state: dict, backbone_weights: str | None = None) -> "OmniModeler":
         """Rebuild a fitted encoder; refuses a backbone whose weights differ from the ones it was fitted on."""
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        if found != FORMAT:
-            raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {FORMAT!r})")
-        if state.get("version") != VERSION:
-            raise InputError(f"Omni-Modeler state version {state.get('version')} is not {VERSION}")
+        if found != ENCODER_FORMAT:
+            raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {ENCODER_FORMAT!r})")
+        if state.get("version") != ENCODER_VERSION:
+            raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSION}")
         model = cls(**state["params"], backbone_weights=backbone_weights)
         expected = state["backbone"]
         if backbone_weights is None and expected["id"].startswith("vgg11-random:"):

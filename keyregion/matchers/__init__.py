@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 from ..errors import InputError
-from .base import Engine, Features, Matcher, PairMatcher, Preprocess, radius_nms
+from .base import Engine, Features, Matcher, PairMatcher, Preprocess, radius_nms, turn_image
 from .loftr import LoFTRConfig, LoFTRMatcher
 from .sift import SiftConfig, SiftMatcher
 from .xfeat import XFeatConfig, XFeatMatcher
@@ -28,4 +28,4 @@ def make_matcher(name: str, **options: object) -> Engine:
 
 __all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LoFTRConfig", "LoFTRMatcher", "Matcher",
            "PairMatcher", "Preprocess", "SiftConfig", "SiftMatcher", "XFeatConfig", "XFeatMatcher", "make_matcher",
-           "radius_nms"]
+           "radius_nms", "turn_image"]

@@ -100,10 +100,11 @@ def radius_nms(keypoints: np.ndarray, scores: np.ndarray, radius: float) -> np.n
 
 
 def unrotate(uv: np.ndarray, k: int, w: int, h: int) -> np.ndarray:
-    """Pixels of the image turned by k quarter turns clockwise back to the (w, h) original."""
-    x, y = uv[:, 0], uv[:, 1]
+    """Pixels of the image turned by k quarter turns clockwise back to the (w, h) original, in
+    float64, where they are exact: a caller that rescales them (a resized frame) rounds once."""
+    x, y = uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64)
     out = [(x, y), (y, h - x), (w - x, h - y), (w - y, x)][k % 4]
-    return np.column_stack(out).astype(np.float32)
+    return np.column_stack(out)
 
 
 def turn_image(image: np.ndarray, deg: int) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
@@ -147,15 +148,19 @@ class Engine(ABC):
     def from_options(cls, **options: object) -> Engine:
         """Build from flat keyword options: `Preprocess` fields (e.g. ``clahe=False``) and the
         engine's config fields; an unknown key raises InputError naming the valid ones."""
-        pre_keys = {f.name for f in fields(Preprocess)}
-        cfg_keys = {f.name for f in fields(cls.config_class)}
-        unknown = sorted(set(options) - pre_keys - cfg_keys)
+        unknown = sorted(set(options) - cls.options())
         if unknown:
-            valid = ", ".join(sorted(pre_keys | cfg_keys))
+            valid = ", ".join(sorted(cls.options()))
             raise InputError(f"matcher {cls.name!r}: unknown option(s) {', '.join(unknown)}; valid: {valid}")
+        pre_keys = {f.name for f in fields(Preprocess)}
         pre = {k: v for k, v in options.items() if k in pre_keys}
-        cfg = {k: v for k, v in options.items() if k in cfg_keys}
+        cfg = {k: v for k, v in options.items() if k not in pre_keys}
         return cls(cls.config_class(**cfg), replace(cls.default_preprocess, **pre))
+
+    @classmethod
+    def options(cls) -> frozenset[str]:
+        """The flat option names `from_options` takes: `Preprocess` and config fields."""
+        return frozenset(f.name for f in (*fields(Preprocess), *fields(cls.config_class)))
 
     @property
     def frame_rotations_deg(self) -> tuple[int, ...]:

@@ -8,6 +8,7 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
+from ..robust import seeded
 from .base import Features, Matcher, Preprocess, radius_nms
 
 _FLANN_KDTREE = 1
@@ -90,7 +91,7 @@ class SiftMatcher(Matcher):
     def match(self, a: Features, b: Features) -> np.ndarray:
         if len(a) == 0 or len(b) < 2:
             return np.zeros((0, 2), np.int64)
-        cv2.setRNGSeed(self.config.seed)  # FLANN's randomized KD-trees draw from OpenCV's RNG
+        seeded(self.config.seed)  # FLANN's randomized KD-trees draw from OpenCV's RNG
         params = {"algorithm": _FLANN_KDTREE, "trees": self.config.flann_trees}
         tree = cv2.flann_Index(self._prepare(b.descriptors), params)
         nn, dist2 = tree.knnSearch(self._prepare(a.descriptors), 2, params={"checks": self.config.flann_checks})

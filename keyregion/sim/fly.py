@@ -25,9 +25,9 @@ import numpy as np
 
 from ..camera import Intrinsics, Pose, footprint, gsd_m, ground_to_image_homography
 from ..errors import InputError
-from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, atomic_folder, frame_name, read_image,
-                      write_frame, write_metadata, write_rows)
-from ..plots import draw_path, save_png
+from ..fileio import atomic_folder
+from ..flight import (TELEMETRY_COLUMNS, TRUTH_COLUMNS, TelemetryRow, TruthRow, frame_name, read_image, write_frame,
+                      write_metadata, write_rows)
 from .paths import PATHS, make_path
 from .render import draw_cars
 from .scene import Car, sample_car
@@ -208,14 +208,21 @@ def car_labels(intr: Intrinsics, pose: Pose, cars: list[Car], corners: np.ndarra
 
 
 def path_picture(world: World, positions: np.ndarray, footprints: list[np.ndarray]) -> np.ndarray:
-    """The flown path (red) and every tenth frame's footprint (white) over the world preview."""
-    preview = read_image(world.root / "preview.png")
-    scale = preview.shape[1] / world.scene.width_m
+    """The flown path (red, its start green) and every tenth frame's footprint (white) over the world preview."""
+    out = read_image(world.root / "preview.png")
+    scale = out.shape[1] / world.scene.width_m
 
     def to_px(en: np.ndarray) -> np.ndarray:
-        return np.stack([(en[:, 0] + world.scene.width_m / 2) * scale, (world.scene.height_m / 2 - en[:, 1]) * scale], 1)
+        px = np.stack([(en[:, 0] + world.scene.width_m / 2) * scale, (world.scene.height_m / 2 - en[:, 1]) * scale], 1)
+        return np.round(px).astype(np.int32)
 
-    return draw_path(preview, to_px(positions), [to_px(f) for f in footprints])
+    thick = max(2, round(min(out.shape[:2]) / 400))
+    for quad in footprints:
+        cv2.polylines(out, [to_px(quad)], True, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
+    path_px = to_px(positions)
+    cv2.polylines(out, [path_px], False, (255, 40, 40), thick, cv2.LINE_AA)
+    cv2.circle(out, tuple(int(v) for v in path_px[0]), 3 * thick, (40, 255, 40), -1, cv2.LINE_AA)
+    return out
 
 
 def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwrite: bool = False,
@@ -291,7 +298,9 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
         write_rows(tmp / "telemetry.csv", telemetry, TELEMETRY_COLUMNS)
         write_rows(tmp / "truth.csv", truth, TRUTH_COLUMNS + ("roll_deg", "pitch_deg"))
         (tmp / "labels.json").write_text(json.dumps(labels) + "\n")
-        save_png(tmp / "path.png", path_picture(world, positions, [footprint(intr, p) for p in poses[::10]]))
+        picture = path_picture(world, positions, [footprint(intr, p) for p in poses[::10]])
+        if not cv2.imwrite(str(tmp / "path.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {tmp / 'path.png'}")
         if changed:
             (tmp / "cars.json").write_text(json.dumps({"cars": world.cars_to_json(cars)}, indent=1) + "\n")
         write_metadata(tmp, intr, config.fps, "kr-sim", f"simulated {config.path} flight at {config.altitude_m:.1f} m",

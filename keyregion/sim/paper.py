@@ -15,7 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from ..flight import atomic_folder
+from ..fileio import atomic_folder
 from .fly import FEET, FlightConfig, simulate_flight
 from .world import WorldConfig, load_world, make_world, write_world
 

@@ -10,6 +10,7 @@ silver sedans and SUVs of nearly the same size.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -96,7 +97,7 @@ class ParkingLot:
     stalls: tuple[Stall, ...]
 
     def corners(self) -> np.ndarray:
-        return _rect_corners(self.center, self.size, self.angle_deg)
+        return rect_corners(self.center, self.size, self.angle_deg)
 
 
 @dataclass(frozen=True)
@@ -134,11 +135,21 @@ class Scene:
         return [s for lot in self.lots for s in lot.stalls]
 
 
-def _rect_corners(center: Point, size: Point, angle_deg: float) -> np.ndarray:
-    """Corners (4, 2) of a rectangle whose `size[0]` side runs along `angle_deg` (from east, CCW)."""
+def axes(angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors along (u) and across (v) a block oriented `angle_deg` from east, counter-clockwise."""
     a = math.radians(angle_deg)
-    u = np.array([math.cos(a), math.sin(a)]) * size[0] / 2
-    v = np.array([-math.sin(a), math.cos(a)]) * size[1] / 2
+    return np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+
+
+def heading_of(direction: Sequence[float]) -> float:
+    """Car heading (clockwise from north) of an east/north direction vector."""
+    return math.degrees(math.atan2(direction[0], direction[1])) % 360.0
+
+
+def rect_corners(center: Point | np.ndarray, size: Point, angle_deg: float) -> np.ndarray:
+    """Corners (4, 2) of a rectangle whose `size[0]` side runs along `angle_deg` (from east, CCW)."""
+    u, v = axes(angle_deg)
+    u, v = u * size[0] / 2, v * size[1] / 2
     c = np.asarray(center, dtype=float)
     return np.array([c - u - v, c + u - v, c + u + v, c - u + v])
 
@@ -215,14 +226,71 @@ def _lot_stalls(center: Point, size: Point, angle_deg: float, stall_w: float = 2
         for offset, faces_plus_v in ((stall_l / 2, False), (stall_l + aisle + stall_l / 2, True)):
             off_v = base + offset
             # a nose-in car faces away from the aisle it drove in from
-            heading_vec = (vx, vy) if faces_plus_v else (-vx, -vy)
-            heading = math.degrees(math.atan2(heading_vec[0], heading_vec[1])) % 360.0
+            heading = heading_of((vx, vy) if faces_plus_v else (-vx, -vy))
             for i in range(n_stalls):
                 off_u = (i - (n_stalls - 1) / 2) * stall_w
                 e = center[0] + off_u * ux + off_v * vx
                 n = center[1] + off_u * uy + off_v * vy
                 stalls.append(Stall(round(e, 3), round(n, 3), round(heading, 3), stall_l, stall_w))
     return tuple(stalls)
+
+
+# ---------------------------------------------------------------- random patches (CarNet's training scenes)
+# Pieces of a small random suburb patch at any orientation; `keyregion.bench.training` lays them out.
+
+def stall_rows(rng: np.random.Generator, centre: np.ndarray, theta: float, length: float, pairs: int,
+               half_extent: float) -> tuple[Stall, ...]:
+    """Double-loaded stall rows of random size along the block's u axis, sometimes angled, kept near the patch."""
+    u, v = axes(theta)
+    stall_w, stall_l, aisle = rng.uniform(2.4, 3.1), rng.uniform(4.9, 6.0), rng.uniform(5.5, 8.0)
+    slant = rng.choice([0.0, rng.uniform(25, 40)]) if rng.random() < 0.2 else 0.0
+    pitch = stall_w / math.cos(math.radians(slant))
+    module = 2 * stall_l + aisle
+    stalls = []
+    for m in range(pairs):
+        base = -pairs * module / 2 + m * module
+        for offset, sign in ((stall_l / 2, -1.0), (stall_l + aisle + stall_l / 2, 1.0)):
+            facing = sign * (v * math.cos(math.radians(slant)) + u * math.sin(math.radians(slant)))
+            for i in range(int(length // pitch)):
+                p = centre + (i - (length // pitch - 1) / 2) * pitch * u + (base + offset) * v
+                if np.all(np.abs(p) < half_extent + 3):
+                    stalls.append(Stall(round(float(p[0]), 3), round(float(p[1]), 3), round(heading_of(facing), 2),
+                                        round(stall_l, 2), round(stall_w, 2)))
+    return tuple(stalls)
+
+
+def scattered_cars(rng: np.random.Generator, centre: np.ndarray, u: np.ndarray, v: np.ndarray,
+                   half_u: float, half_v: float, count: int) -> list[Car]:
+    """Cars at any heading on open pavement (unmarked lots, depots), never overlapping each other."""
+    cars: list[Car] = []
+    for _ in range(count * 4):
+        if len(cars) == count:
+            break
+        p = centre + rng.uniform(-half_u, half_u) * u + rng.uniform(-half_v, half_v) * v
+        if all(math.hypot(p[0] - c.e, p[1] - c.n) > 5.6 for c in cars):
+            cars.append(sample_car(rng, len(cars), Stall(float(p[0]), float(p[1]), float(rng.uniform(0, 360)))))
+    return cars
+
+
+def road_cars(rng: np.random.Generator, centre: np.ndarray, u: np.ndarray, v: np.ndarray, width: float,
+              lanes: int, half_extent: float) -> list[Car]:
+    """Traffic in the lanes (both directions); sometimes the outer lanes are curbside parking instead."""
+    cars: list[Car] = []
+    lane_w = width / lanes
+    parked_outer = rng.random() < 0.3
+    reach = half_extent * 1.5
+    for k in range(lanes):
+        direction = 1.0 if k >= lanes / 2 else -1.0
+        parked = parked_outer and k in (0, lanes - 1)
+        offset = -width / 2 + (k + 0.5) * lane_w + (0.25 * direction if parked else 0.0)
+        density = rng.uniform(0.5, 1.0) if parked else rng.uniform(0.0, 1.0)
+        s = -reach + rng.uniform(0, 10)
+        while s < reach:
+            if rng.random() < density:
+                p = centre + s * u + offset * v
+                cars.append(sample_car(rng, len(cars), Stall(float(p[0]), float(p[1]), heading_of(direction * u))))
+            s += (rng.uniform(5.8, 8.0) if parked else rng.uniform(6.0, 9.0) + rng.exponential(6.0))
+    return [c for c in cars if abs(c.e) < half_extent + 3 and abs(c.n) < half_extent + 3]
 
 
 def generate_scene(rng: np.random.Generator, width_m: float = 500.0, height_m: float = 500.0) -> Scene:
@@ -306,7 +374,7 @@ def _fill_cell(rng, cell, road_edges, lots, buildings, driveways, occupied) -> N
             if bld_len > 15:
                 bld_center = place(bld_a, 4 + bld_depth / 2)
                 bld_size = extent(bld_len, bld_depth)
-                corners = _rect_corners(bld_center, bld_size, 0.0)
+                corners = rect_corners(bld_center, bld_size, 0.0)
                 hvac = tuple(
                     (float(bld_center[0] + rng.uniform(-0.35, 0.35) * bld_size[0]),
                      float(bld_center[1] + rng.uniform(-0.35, 0.35) * bld_size[1]))

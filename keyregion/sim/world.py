@@ -26,7 +26,7 @@ import rasterio
 from affine import Affine
 
 from ..errors import InputError
-from ..flight import atomic_folder
+from ..fileio import atomic_folder
 from ..geo import LocalFrame, write_geotiff
 from .render import Light, draw_cars, render_day, render_ground
 from .scene import Car, Scene, generate_scene, park_cars, scene_from_json, scene_to_json

@@ -2,8 +2,10 @@
 
     python benchmarks/run.py docs/BENCHMARKS.md      (or: make benchmark; --only SECTION redoes one)
 
-Every figure is measured on this machine and written with the command that made it. The
-paper's Tables 1–3 come from `keyregion.bench.paper`, as `kr-eval paper` writes them.
+Checkout-only developer code: it writes the checkout's docs/img, found beside this file, so it
+lives here and not in the installed package. Every figure is measured on this machine and
+written with the command that made it; the paper's Tables 1–3 and the real-data checks come
+from `keyregion.bench`, as `kr-eval` runs them.
 """
 
 from __future__ import annotations
@@ -17,11 +19,30 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .paper import Plan, Setup, locate, prepare, table1, table2, table3
-from .real import cats_vehicles, default_data, uas_columbus
-from .runner import REPO, Steps, folder_mb, kr, machine, save_png, splice
+from keyregion.bench.paper import Plan, Setup, locate, prepare, table1, table2, table3
+from keyregion.bench.real import cats_vehicles, default_data, uas_columbus
+from keyregion.bench.runner import Steps, kr, machine
+from keyregion.plots import save_png
 
-IMG = REPO / "docs" / "img"
+IMG = Path(__file__).resolve().parent.parent / "docs" / "img"
+
+
+def splice(old: str, new_lines: list[str]) -> str:
+    """Replace the sections (## headings) that `new_lines` holds, keeping the others as they were."""
+    def blocks(text: str) -> list[str]:
+        out: list[str] = []
+        for line in text.splitlines():
+            if line.startswith("## ") or not out:
+                out.append("")
+            out[-1] += line + "\n"
+        return out
+    new_blocks = {b.splitlines()[0]: b for b in blocks("\n".join(new_lines) + "\n") if b.startswith("## ")}
+    kept = [new_blocks.pop(b.splitlines()[0], b) for b in blocks(old)]
+    return "".join(kept + list(new_blocks.values()))
+
+
+def folder_mb(path: Path) -> float:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 1e6
 
 
 def _mapped(work: Path) -> Setup:
@@ -30,7 +51,7 @@ def _mapped(work: Path) -> Setup:
 
 
 def simulator_section(work: Path, repeats: int = 3) -> list[str]:
-    from ..flight import Flight
+    from keyregion.flight import Flight
 
     times, summary = [], None
     for i in range(repeats):
@@ -87,12 +108,12 @@ def detection_section(work: Path) -> list[str]:
     """Built-in detector: accuracy on held-aside synthetic flights and on real crops, and speed."""
     from dataclasses import replace
 
-    from ..detection import SliceConfig, make_detection_model
-    from ..detection.sliced import detect_images
-    from ..evaluation import detection_scores
-    from ..sim.fly import simulate_flight
-    from ..sim.paper import paper_flights
-    from ..sim.world import load_world
+    from keyregion.detection import SliceConfig, make_detection_model
+    from keyregion.detection.sliced import detect_images
+    from keyregion.evaluation import detection_scores
+    from keyregion.sim.fly import simulate_flight
+    from keyregion.sim.paper import paper_flights
+    from keyregion.sim.world import load_world
 
     setup = work / "paper0"
     world = load_world(setup / "world")
@@ -140,9 +161,9 @@ def detection_section(work: Path) -> list[str]:
 
 def pipeline_section(work: Path) -> list[str]:
     """kr-map on Flight Path #1 and kr-locate on Flight Path #2 (200 ft, 300 ft): the paper's pipeline."""
-    from ..dictionary import IdentityDictionary
-    from ..evaluation import flight_cars, identity_scores
-    from ..mapping import MappingConfig
+    from keyregion.dictionary import IdentityDictionary
+    from keyregion.evaluation import flight_cars, identity_scores
+    from keyregion.mapping import MappingConfig
 
     setup = work / "paper0"
     if not setup.exists():
@@ -207,9 +228,9 @@ def robustness_section(work: Path) -> list[str]:
     """Table 2 (probability threshold), Table 3 (blur, key-region vs keypoint), and the hard cases."""
     from dataclasses import replace
 
-    from ..sim.fly import simulate_flight
-    from ..sim.paper import paper_flights
-    from ..sim.world import load_world
+    from keyregion.sim.fly import simulate_flight
+    from keyregion.sim.paper import paper_flights
+    from keyregion.sim.world import load_world
 
     mapped = _mapped(work)
     setup, steps = mapped.root, Steps()
@@ -252,7 +273,7 @@ def robustness_section(work: Path) -> list[str]:
 
 def reid_section(work: Path) -> list[str]:
     """Top-1 re-identification of the Omni-Modeler and its baselines (keyregion/bench/reid.py)."""
-    from .reid import format_table, paper_table
+    from keyregion.bench.reid import format_table, paper_table
 
     setup = work / "paper0"
     if not setup.exists():
@@ -276,8 +297,10 @@ def mavlink_section(work: Path) -> list[str]:
     """GPS_INPUT as an autopilot receives it: a real 200 ft track streamed to a UDP socket, decoded."""
     import socket
 
-    from ..mavlink import MavlinkBridge, MavlinkConfig, decode_gps_input, mavutil
-    from ..tracks import read_track_csv
+    from pymavlink.dialects.v20 import common as mav2
+
+    from keyregion.mavlink import MavlinkBridge, MavlinkConfig, decode_gps_input
+    from keyregion.tracks import read_track_csv
 
     mapped = _mapped(work)
     setup, dictionary = mapped.root, mapped.dictionary
@@ -290,7 +313,7 @@ def mavlink_section(work: Path) -> list[str]:
         with MavlinkBridge(f"udpout:127.0.0.1:{sock.getsockname()[1]}", MavlinkConfig(profile="autopilot")) as bridge:
             for point in points:
                 bridge.send(point)
-        parser, decoded = mavutil.mavlink.MAVLink(None), []
+        parser, decoded = mav2.MAVLink(None), []
         try:
             while True:
                 packet = sock.recv(65535)
@@ -319,8 +342,8 @@ def mavlink_section(work: Path) -> list[str]:
 
 def ilkeston_section(work: Path) -> list[str]:
     """Real DJI photos: self-calibrated telemetry georeferencing and key-region localization (kr-eval real)."""
-    from .ilkeston import SPLITS, split_tag
-    from .ilkeston import ilkeston_section as section
+    from keyregion.bench.ilkeston import SPLITS, split_tag
+    from keyregion.bench.ilkeston import ilkeston_section as section
 
     lines = section(default_data() / "ilkeston", work / "ilkeston")
     pictures = {"all_identities.png": ("ilkeston_identities.png", "identities of all 20 photos (self-calibrated)")}
@@ -339,21 +362,21 @@ def ilkeston_section(work: Path) -> list[str]:
 
 def keypoints_section(work: Path) -> list[str]:
     """The keypoint engines: same-day vs other-day map, CLAHE, cold start, a 4× map (issue #6)."""
-    from .keypoints import keypoint_section
+    from keyregion.bench.keypoints import keypoint_section
 
     return keypoint_section(work / "keypoints", quick=False, setup=_mapped(work).root)
 
 
 def satellite_section(work: Path) -> list[str]:
     """Real UAV → satellite registration per engine (kr-eval real --only uav-satellite-pairs)."""
-    from .satellite import satellite_pairs_section
+    from keyregion.bench.satellite import satellite_pairs_section
 
     return satellite_pairs_section(default_data() / "uav-satellite-pairs", work / "satellite")
 
 
 def columbus_section(work: Path) -> list[str]:
     """uas-columbus: key-region localization of frames from a dictionary of their neighbours (kr-eval real)."""
-    from .columbus import columbus_localization
+    from keyregion.bench.columbus import columbus_localization
 
     return [line for table in columbus_localization(default_data() / "uas-columbus", work / "columbus")
             for line in table.markdown(machine())]

@@ -1,6 +1,6 @@
 """Train CarNet on domain-randomized simulator renders (a developer script, not a user command).
 
-    python -m keyregion.detection.training --seed 0 --out keyregion/detection/weights/carnet.pt
+    python -m keyregion.bench.training --seed 0 --out keyregion/detection/weights/carnet.pt
 
 Why the data look the way they do:
 - many small random scenes (a lot with stall rows, scattered cars, roads with traffic and
@@ -32,12 +32,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..detection.carnet import STRIDE, CarNet, decode, suppress_duplicates
+from ..detection.sliced import Detection
 from ..evaluation import detection_scores
 from ..sim.fly import car_corners
 from ..sim.render import Light, render_day, world_to_pixel
-from ..sim.scene import Building, Car, ParkingLot, Road, Scene, Stall, Tree, park_cars, sample_car
-from .carnet import STRIDE, CarNet, decode, suppress_duplicates
-from .sliced import Detection
+from ..sim.scene import (Building, Car, ParkingLot, Road, Scene, Tree, axes, park_cars, rect_corners, road_cars,
+                         scattered_cars, stall_rows)
 
 TRAIN_SEED_BASE = 1000          # scene seeds below 1000 are reserved (benchmark worlds use 0–99)
 VAL_SEED_BASE = 900_000         # held-out scenes, the same for every training seed
@@ -66,21 +67,6 @@ class Recipe:
 
 # ---------------------------------------------------------------- scenes
 
-def _axes(theta_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors along (u) and across (v) a block oriented `theta_deg` from east, counter-clockwise."""
-    a = math.radians(theta_deg)
-    return np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
-
-
-def _heading(direction: np.ndarray) -> float:
-    """Car heading (clockwise from north) of an east/north direction vector."""
-    return math.degrees(math.atan2(direction[0], direction[1])) % 360.0
-
-
-def _rect(centre: np.ndarray, u: np.ndarray, v: np.ndarray, half_u: float, half_v: float) -> np.ndarray:
-    return np.array([centre + su * half_u * u + sv * half_v * v for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
-
-
 class _Blocked:
     """Rectangles already used (lot, road, building), so trees and buildings do not land on them."""
 
@@ -94,61 +80,6 @@ class _Blocked:
         return any(abs((point - c) @ u) < hu + pad and abs((point - c) @ v) < hv + pad for c, u, v, hu, hv in self.rects)
 
 
-def _stall_rows(rng: np.random.Generator, centre: np.ndarray, theta: float, length: float, pairs: int,
-                half_extent: float) -> tuple[Stall, ...]:
-    """Double-loaded stall rows along the block's u axis, sometimes angled, kept near the scene."""
-    u, v = _axes(theta)
-    stall_w, stall_l, aisle = rng.uniform(2.4, 3.1), rng.uniform(4.9, 6.0), rng.uniform(5.5, 8.0)
-    slant = rng.choice([0.0, rng.uniform(25, 40)]) if rng.random() < 0.2 else 0.0
-    pitch = stall_w / math.cos(math.radians(slant))
-    module = 2 * stall_l + aisle
-    stalls = []
-    for m in range(pairs):
-        base = -pairs * module / 2 + m * module
-        for offset, sign in ((stall_l / 2, -1.0), (stall_l + aisle + stall_l / 2, 1.0)):
-            facing = sign * (v * math.cos(math.radians(slant)) + u * math.sin(math.radians(slant)))
-            for i in range(int(length // pitch)):
-                p = centre + (i - (length // pitch - 1) / 2) * pitch * u + (base + offset) * v
-                if np.all(np.abs(p) < half_extent + 3):
-                    stalls.append(Stall(round(float(p[0]), 3), round(float(p[1]), 3), round(_heading(facing), 2),
-                                        round(stall_l, 2), round(stall_w, 2)))
-    return tuple(stalls)
-
-
-def _scattered_cars(rng: np.random.Generator, centre: np.ndarray, u: np.ndarray, v: np.ndarray,
-                    half_u: float, half_v: float, count: int) -> list[Car]:
-    """Cars at any heading on open pavement (unmarked lots, depots), never overlapping each other."""
-    cars: list[Car] = []
-    for _ in range(count * 4):
-        if len(cars) == count:
-            break
-        p = centre + rng.uniform(-half_u, half_u) * u + rng.uniform(-half_v, half_v) * v
-        if all(math.hypot(p[0] - c.e, p[1] - c.n) > 5.6 for c in cars):
-            cars.append(sample_car(rng, len(cars), Stall(float(p[0]), float(p[1]), float(rng.uniform(0, 360)))))
-    return cars
-
-
-def _road_cars(rng: np.random.Generator, centre: np.ndarray, u: np.ndarray, v: np.ndarray, width: float,
-               lanes: int, half_extent: float) -> list[Car]:
-    """Traffic in the lanes (both directions); sometimes the outer lanes are curbside parking instead."""
-    cars: list[Car] = []
-    lane_w = width / lanes
-    parked_outer = rng.random() < 0.3
-    reach = half_extent * 1.5
-    for k in range(lanes):
-        direction = 1.0 if k >= lanes / 2 else -1.0
-        parked = parked_outer and k in (0, lanes - 1)
-        offset = -width / 2 + (k + 0.5) * lane_w + (0.25 * direction if parked else 0.0)
-        density = rng.uniform(0.5, 1.0) if parked else rng.uniform(0.0, 1.0)
-        s = -reach + rng.uniform(0, 10)
-        while s < reach:
-            if rng.random() < density:
-                p = centre + s * u + offset * v
-                cars.append(sample_car(rng, len(cars), Stall(float(p[0]), float(p[1]), _heading(direction * u))))
-            s += (rng.uniform(5.8, 8.0) if parked else rng.uniform(6.0, 9.0) + rng.exponential(6.0))
-    return [c for c in cars if abs(c.e) < half_extent + 3 and abs(c.n) < half_extent + 3]
-
-
 def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[Car]]:
     """A square patch of suburb `size_m` wide: some of a lot, a road, a building, trees, cars.
 
@@ -157,7 +88,7 @@ def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[C
     """
     half = size_m / 2
     theta = rng.uniform(0, 180)
-    u, v = _axes(theta)
+    u, v = axes(theta)
     blocked = _Blocked()
     roads, lots, buildings, trees, cars = [], [], [], [], []
     along = rng.uniform(-0.3, 0.3) * size_m
@@ -169,7 +100,7 @@ def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[C
         lot_len = rng.uniform(0.4, 1.6) * size_m
         lot_depth = pairs * 18.5 + 4 if kind == "rows" else rng.uniform(12, 40)
         centre = along * u + (v_at + lot_depth / 2) * v
-        stalls = _stall_rows(rng, centre, theta, lot_len - 4, pairs, half) if kind == "rows" else ()
+        stalls = stall_rows(rng, centre, theta, lot_len - 4, pairs, half) if kind == "rows" else ()
         lots.append(ParkingLot((float(centre[0]), float(centre[1])), (lot_len, lot_depth), theta, stalls))
         blocked.add(centre, u, v, lot_len / 2, lot_depth / 2)
         occupancy = 0.0 if rng.random() < 0.1 else rng.uniform(0.25, 1.0)
@@ -177,7 +108,7 @@ def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[C
             cars += park_cars(rng, tuple(lots), occupancy)
         elif kind == "open":
             area = lot_len * lot_depth / 30
-            cars += _scattered_cars(rng, centre, u, v, lot_len / 2 - 2.5, lot_depth / 2 - 2.5, int(area * occupancy))
+            cars += scattered_cars(rng, centre, u, v, lot_len / 2 - 2.5, lot_depth / 2 - 2.5, int(area * occupancy))
     if rng.random() < 0.65:
         width, lanes = (rng.uniform(7, 9), 2) if rng.random() < 0.6 else (rng.uniform(13, 16), 4)
         offset = v_at - rng.uniform(3, 12) - width / 2 if kind != "none" else rng.uniform(-0.4, 0.4) * size_m
@@ -186,7 +117,7 @@ def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[C
         roads.append(Road(tuple((float(p[0]), float(p[1])) for p in ends), width, lanes))
         blocked.add(centre, u, v, 2 * size_m, width / 2 + 4.5)
         if rng.random() < 0.75:
-            cars += _road_cars(rng, centre, u, v, width, lanes, half)
+            cars += road_cars(rng, centre, u, v, width, lanes, half)
     if rng.random() < 0.5:
         b_depth, b_len = rng.uniform(12, 45), rng.uniform(15, 80)
         gap = rng.uniform(3, 12)
@@ -195,8 +126,9 @@ def random_scene(rng: np.random.Generator, size_m: float) -> tuple[Scene, list[C
         if not blocked.hits(centre, 0.0):
             hvac = [centre + rng.uniform(-0.4, 0.4) * b_len * u + rng.uniform(-0.4, 0.4) * b_depth * v
                     for _ in range(int(rng.integers(0, 10)))]
-            buildings.append(Building(tuple((float(x), float(y)) for x, y in _rect(centre, u, v, b_len / 2, b_depth / 2)),
-                                      float(rng.uniform(4, 14)), str(rng.choice(["gravel", "membrane", "metal"])),
+            footprint = rect_corners(centre, (b_len, b_depth), theta)
+            buildings.append(Building(tuple((float(x), float(y)) for x, y in footprint), float(rng.uniform(4, 14)),
+                                      str(rng.choice(["gravel", "membrane", "metal"])),
                                       tuple((float(x), float(y)) for x, y in hvac)))
             blocked.add(centre, u, v, b_len / 2 + 1, b_depth / 2 + 1)
     for _ in range(int(rng.integers(0, 10))):
@@ -529,7 +461,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scenes", type=int, default=Recipe.scenes)
     args = parser.parse_args(argv)
     recipe = replace(Recipe(), iterations=args.iterations, scenes=args.scenes)
-    command = "python -m keyregion.detection.training " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m keyregion.bench.training " + " ".join(sys.argv[1:] if argv is None else argv)
     record = train(args.seed, args.out, recipe, command)
     print(f"wrote {args.out} and {args.out.with_suffix('.json')} in {record['seconds']['total']:.0f} s")
 

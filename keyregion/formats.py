@@ -1,0 +1,8 @@
+"""The encoder state's format name and version, in a module that imports nothing.
+
+The identity dictionary checks the encoder state it carries against these without loading the
+encoder itself: importing `keyregion.encoders` loads torch, which `kr-dict validate` has no use for.
+"""
+
+ENCODER_FORMAT = "keyregion-omni-modeler"
+ENCODER_VERSION = 1

@@ -1,0 +1,152 @@
+"""What the importers share: the frame writer, camera guesses, number parsing, and the
+finishing step that writes telemetry.csv and flight.json and sums up the import."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from ..camera import Intrinsics
+from ..errors import InputError
+from ..flight import TELEMETRY_COLUMNS, TelemetryRow, frame_name, write_metadata, write_rows
+
+# The common DJI wide lens is 24 mm full-frame equivalent: 2 atan(18 / 24) = 73.7 deg across
+# the sensor width, which 16:9 video keeps (it crops the 4:3 sensor in height only).
+DEFAULT_HFOV_DEG = 73.7
+
+PHOTO_SUFFIXES = (".jpg", ".jpeg")
+
+
+class TelemetryError(InputError):
+    """Telemetry or image metadata that cannot be read as the format says."""
+
+
+@dataclass
+class ImportSummary:
+    """What an import wrote: the `--json` summary of `kr-import`."""
+
+    out: str
+    frames: int
+    with_gps: int
+    camera: dict
+    source: str
+    fps: float
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def parse_number(text: str, what: str, where: str) -> float:
+    """A finite float, or a TelemetryError that names the place and the bad text."""
+    value = text.strip()
+    try:
+        number = float(value)
+    except ValueError:
+        raise TelemetryError(f"{where}: {what} {value!r} is not a number") from None
+    if not math.isfinite(number):
+        raise TelemetryError(f"{where}: {what} {value!r} is not finite")
+    return number
+
+
+def camera_attitude(gimbal_yaw: float, gimbal_pitch: float, gimbal_roll: float) -> tuple[float, float, float]:
+    """(heading, pitch, roll) of a gimbal camera in our Pose convention (camera.py).
+
+    DJI gimbal angles are ZYX Euler angles of a frame whose x axis is the optical axis, so
+    pitch -90 is nadir. Our pose is a nadir camera on a body with ZYX heading, pitch, roll;
+    the two differ by a 90 deg turn about y: gimbal -70 gives pitch +20 (20 deg forward), and
+    gimbal roll at nadir turns the image about the optical axis, i.e. adds to the heading.
+    """
+    rot = Rotation.from_euler("ZYX", [gimbal_yaw, gimbal_pitch, gimbal_roll], degrees=True)
+    heading, pitch, roll = (rot * Rotation.from_euler("Y", 90.0, degrees=True)).as_euler("ZYX", degrees=True)
+    return float(heading % 360.0), float(pitch), float(roll)
+
+
+class FrameWriter:
+    """Writes frames/NNNNNN.jpg, resizing to at most `max_width` px wide; JPEGs that need no
+    resizing are copied byte for byte, so nothing is lost to a second compression."""
+
+    def __init__(self, root: Path, max_width: int | None, jpeg_quality: int = 92) -> None:
+        if max_width is not None and max_width < 16:
+            raise InputError(f"--max-width {max_width}: give at least 16 px")
+        self.frames = root / "frames"
+        self.frames.mkdir()
+        self.max_width = max_width
+        self.jpeg_quality = jpeg_quality
+
+    def size(self, width: int, height: int) -> tuple[int, int]:
+        """Output size for a source of this size."""
+        if self.max_width is None or width <= self.max_width:
+            return width, height
+        return self.max_width, max(1, round(height * self.max_width / width))
+
+    def write_file(self, frame: int, path: Path, width: int, height: int) -> None:
+        if path.suffix.lower() in PHOTO_SUFFIXES and self.size(width, height) == (width, height):
+            (self.frames / frame_name(frame)).write_bytes(path.read_bytes())
+            return
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise InputError(f"{path}: cannot be read as an image")
+        self.write_image(frame, image)
+
+    def write_image(self, frame: int, image_bgr: np.ndarray) -> None:
+        height, width = image_bgr.shape[:2]
+        size = self.size(width, height)
+        if size != (width, height):
+            image_bgr = cv2.resize(image_bgr, size, interpolation=cv2.INTER_AREA)
+        path = self.frames / frame_name(frame)
+        if not cv2.imwrite(str(path), image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]):
+            raise OSError(f"could not write frame {frame} under {self.frames}")
+
+
+def scaled_camera(camera: Intrinsics, width: int, height: int) -> Intrinsics:
+    """The same camera for frames resized to width x height (principal point kept centred)."""
+    sx, sy = width / camera.width, height / camera.height
+    return Intrinsics(width, height, camera.fx * sx, camera.fy * sy, width / 2.0, height / 2.0)
+
+
+def lens_camera(width: int, height: int, fx: float | None, hfov_deg: float | None) -> tuple[Intrinsics, str]:
+    """Intrinsics for a camera that does not describe its lens: a given fx or field of view,
+    else DEFAULT_HFOV_DEG; with how fx was found, for the notes."""
+    if fx is not None:
+        return Intrinsics(width, height, fx, fx, width / 2.0, height / 2.0), f"fx {fx:g} px given"
+    hfov = DEFAULT_HFOV_DEG if hfov_deg is None else hfov_deg
+    if not 0.0 < hfov < 180.0:
+        raise InputError(f"--hfov-deg {hfov:g}: give a field of view between 0 and 180 deg")
+    guess = " (default: a 24 mm-equivalent DJI lens)" if hfov_deg is None else ""
+    return Intrinsics.from_fov(width, height, hfov), f"fx from a horizontal FOV of {hfov:g} deg{guess}"
+
+
+def progress_bar(items: Iterable, progress: bool, desc: str, total: int | None = None) -> Iterable:
+    """A tqdm bar over `items` that `progress=False` (kr-import -q) hides."""
+    return tqdm(items, desc=desc, total=total, unit="frame", disable=not progress, leave=False)
+
+
+def finish(root: Path, out: Path, camera: Intrinsics, fps: float, source: str, notes: Sequence[str],
+           rows: Sequence[TelemetryRow], frames: list[dict], warnings: Sequence[str], started: float) -> ImportSummary:
+    """Write telemetry.csv and flight.json into the folder being built; summarise."""
+    write_rows(root / "telemetry.csv", rows, TELEMETRY_COLUMNS)
+    write_metadata(root, camera, fps, source, " ".join(notes), frames=frames)
+    with_gps = sum(row.lat is not None and row.lon is not None for row in rows)
+    return ImportSummary(str(out), len(rows), with_gps, camera.to_json(), source, round(fps, 6), list(warnings),
+                         round(time.perf_counter() - started, 2))
+
+
+def note_missing_gps(rows: Sequence[TelemetryRow], warnings: list[str], what: str) -> None:
+    """Warn how many of the rows (photos, frames, images: `what`) have no position."""
+    missing = sum(row.lat is None or row.lon is None for row in rows)
+    if missing:
+        warnings.append(f"{missing} of {len(rows)} {what} have no GPS position (lat/lon left empty)")
+
+
+def image_folder(src: Path) -> Path:
+    """SRC/images when SRC is a dataset folder holding one (as in shared/data/real), else SRC."""
+    if not src.is_dir():
+        raise InputError(f"{src}: not a folder of images")
+    return src / "images" if (src / "images").is_dir() else src

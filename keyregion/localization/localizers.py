@@ -1,0 +1,185 @@
+"""Localizers: one frame (pixels, cars, height and attitude, the filter's prior) → one `Fix`.
+
+All three speak the `Localizer` protocol, so the flight loop, the filter and the outputs never
+ask which one runs:
+- `KeyRegionLocalizer`: cars → the dictionary's encoder → re-identification → pose;
+- `KeypointLocalizer`: the frame registered to the reference map (`registration.py`, the
+  engine kr-map's keypoint georeferencing uses) → the camera below the homography;
+- `FallbackLocalizer`: key-region first, keypoints where too few cars are in view.
+
+Telemetry lat/lon and truth never reach a localizer: a `TelemetryRow` is read for its height
+and attitude only, and the `Prior` is the filter's own prediction (or the user's `--init`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..detection.sliced import Detection
+from ..dictionary import IdentityDictionary
+from ..encoders import OmniModeler
+from ..flight import TelemetryRow
+from ..geo import LocalFrame, ReferenceMap
+from ..registration import Registrar, Tracker, camera_position
+from .config import LocateConfig
+from .identities import IdentityIndex, Match
+from .pose import Fix, predicted_ground, solve_ground_pose
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Where the camera probably is (local metres of the localizer's frame), how sure (1 sigma),
+    and its heading when known: the filter's prediction, or a rough start from the user."""
+
+    en: tuple[float, float]
+    sigma_m: float = 0.0
+    heading_deg: float | None = None
+
+
+class Localizer(Protocol):
+    """What the flight loop needs of a localizer. `frame` is the local frame its fixes are in;
+    `needs_prior` says it cannot start without a `Prior` (a dense matcher has no index);
+    `locate` writes its stages' seconds into `times` when given one."""
+
+    frame: LocalFrame
+    needs_prior: bool
+    warnings: list[str]
+
+    def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
+               prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix: ...
+
+
+class _Stopwatch:
+    """Seconds since the last `lap`, written under a stage name (into a dict someone else owns)."""
+
+    def __init__(self, times: dict[str, float] | None) -> None:
+        self.times = {} if times is None else times
+        self.start = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.times[stage] = now - self.start
+        self.start = now
+
+
+class KeyRegionLocalizer:
+    """Localizes frames against one identity dictionary, with the dictionary's own encoder."""
+
+    needs_prior = False
+
+    def __init__(self, dictionary: IdentityDictionary, camera: Intrinsics, config: LocateConfig = LocateConfig(),
+                 backbone_weights: str | None = None) -> None:
+        self.camera, self.config = camera, config
+        self.index = IdentityIndex(dictionary, config)
+        self.encoder = OmniModeler.from_state(dictionary.encoder, backbone_weights)
+        self.frame = self.index.frame
+        # the mapping flight's height sizes the search around a prior when the barometer is silent
+        self.mapping_height_m: float | None = dictionary.source.get("altitude_m")
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.index.warnings
+
+    def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
+               prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
+        """Encode the frame's strongest cars, re-identify them (by appearance; around a prior
+        with a heading also by position), and solve the pose."""
+        cfg, clock = self.config, _Stopwatch(times)
+        dets = sorted(detections, key=lambda d: -d.score)[: cfg.max_queries]
+        if len(dets) < cfg.min_inliers:
+            return Fix(False, f"{len(dets)} cars in view", detections=len(detections))
+        gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
+        descriptors = self.encoder.transform([self.encoder.prepare(image, d.bbox, gsd) for d in dets])
+        clock.lap("encode")
+        matched = self.index.match(descriptors, self._candidates(prior, row.alt_m))
+        guided = self._guided(descriptors, dets, row, prior, matched)
+        matches = [Match(q, i, p, dets[q].center, tuple(self.index.centers[i]), g)
+                   for g, found in ((False, matched), (True, guided)) for q, i, p in found]
+        clock.lap("match")
+        fix = solve_ground_pose(matches, self.camera, row, cfg, len(detections))
+        clock.lap("pose")
+        return fix
+
+    def _candidates(self, prior: Prior | None, height_m: float | None) -> np.ndarray | None:
+        """Identities within the footprint around the prior, plus 3 sigma and `search_margin_m`
+        (all of them without a prior, or without any height to size the footprint by)."""
+        h = height_m or self.mapping_height_m
+        if prior is None or not h:
+            return None
+        footprint = h * math.hypot(self.camera.width / self.camera.fx, self.camera.height / self.camera.fy) / 2
+        return self.index.near(prior.en, footprint + 3 * prior.sigma_m + self.config.search_margin_m)
+
+    def _guided(self, descriptors: np.ndarray, dets: Sequence[Detection], row: TelemetryRow, prior: Prior | None,
+                matched: list[tuple[int, int, float]]) -> list[tuple[int, int, float]]:
+        """Guided matches for the cars and identities the k-NN vote left (one-to-one with its
+        own); they need a prior with a heading and the barometer."""
+        if prior is None or prior.heading_deg is None or not row.alt_m or row.alt_m <= 0:
+            return []
+        uv = np.array([d.center for d in dets])
+        predicted = predicted_ground(self.camera, uv, row, prior.en, prior.heading_deg)
+        cars, identities = {q for q, _, _ in matched}, {i for _, i, _ in matched}
+        return [m for m in self.index.guided(descriptors, predicted, prior.sigma_m)
+                if m[0] not in cars and m[1] not in identities]
+
+
+class KeypointLocalizer:
+    """kr-locate's keypoint mode: each frame registered to the reference map by a `Registrar`
+    (tracked from frame to frame), the camera position from the homography. Until the tracker
+    has a registration of its own, a prior narrows its search; a dense matcher needs one to
+    start at all."""
+
+    warnings: list[str] = []
+
+    def __init__(self, ref_map: ReferenceMap, registrar: Registrar, camera: Intrinsics,
+                 frame: LocalFrame | None = None) -> None:
+        self.ref_map, self.camera, self.frame = ref_map, camera, frame or ref_map.frame
+        self.tracker = Tracker(registrar)
+        self.needs_prior = registrar.needs_prior
+
+    def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
+               prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
+        clock = _Stopwatch(times)
+        gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
+        hint = None if prior is None else \
+            tuple(map(float, self.ref_map.latlon_to_pixel(*self.frame.to_latlon(*prior.en))))
+        reg = self.tracker(image, gsd, hint)
+        clock.lap("register")
+        if not reg.ok:
+            return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers)
+        cam = camera_position(reg, self.camera, self.ref_map)
+        e, n = self.frame.to_enu(*self.ref_map.pixel_to_latlon(cam.u, cam.v))
+        residual = reg.reprojection_rmse_px * self.ref_map.gsd_m
+        k = reg.inliers
+        return Fix(True, "", float(e), float(n), cam.height_m, reg.rotation_deg % 360.0, matches=reg.matches,
+                   inliers=k, residual_m=residual, model=reg.model, strength=round(k / (k + 30.0), 4),
+                   sigma_m=math.hypot(0.5, residual) * math.sqrt(30.0 / k))
+
+
+class FallbackLocalizer:
+    """Key-region fixes first; a frame without enough cars (parkland, an empty lot) falls back
+    to keypoints against the reference map. The track stays in the primary's frame."""
+
+    def __init__(self, primary: Localizer, fallback: Localizer) -> None:
+        self.primary, self.fallback = primary, fallback
+        self.frame, self.needs_prior = primary.frame, primary.needs_prior
+
+    @property
+    def warnings(self) -> list[str]:
+        return [*self.primary.warnings, *self.fallback.warnings]
+
+    def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
+               prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
+        fix = self.primary.locate(image, detections, row, prior, times)
+        if fix.ok:
+            return fix
+        other = self.fallback.locate(image, detections, row, prior, times)
+        if not other.ok:
+            return replace(fix, reason=f"{fix.reason}; keypoints: {other.reason}")
+        return replace(other, model=f"keypoints-{other.model}", detections=fix.detections)
