@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from keyregion.bench.paper import Plan, Setup, locate, prepare, table1, table2, table3
-from keyregion.bench.real import cats_vehicles, default_data, uas_columbus
+from keyregion.bench.real import cats_vehicles, default_data
 from keyregion.bench.runner import Steps, kr, machine
 from keyregion.plots import save_png
 
@@ -272,25 +272,57 @@ def robustness_section(work: Path) -> list[str]:
 
 
 def reid_section(work: Path) -> list[str]:
-    """Top-1 re-identification of the Omni-Modeler and its baselines (keyregion/bench/reid.py)."""
-    from keyregion.bench.reid import format_table, paper_table
+    """Top-1 re-identification per backbone of the Omni-Modeler, real and simulated (keyregion/bench/reid.py)."""
+    from keyregion.bench.reid import (CROSS_LINE_M, CROSS_LINE_MARGIN_M, NoGroundTruth, backbone_table,
+                                      crossline_flight, crossline_summary, format_table)
+    from keyregion.encoders import BACKBONES, DEFAULT_BACKBONE
 
     setup = work / "paper0"
     if not setup.exists():
         kr("kr-sim", "paper", str(setup))
-    columbus = default_data() / "uas-columbus"
-    lines = ["## Re-identification: the Omni-Modeler against baselines", "",
-             "`python -m keyregion.bench.reid --paper SETUP --columbus uas-columbus`. Backbone: seeded random VGG-11 "
-             "(no ImageNet weights can be downloaded here; no pretrained backbone was tried yet). "
-             "Simulator: gallery = the mapping flight (2 views per car), queries = each car's most central view "
-             "in the later flights (another path, heading and height); 300 mapped cars drawn at random (seed 0).", "",
-             format_table(paper_table(setup, max_cars=300)), ""]
-    if columbus.is_dir():
-        lines += ["Real `uas-columbus` tracks (evaluation only): gallery = first frame, queries = last frame.", "",
-                  *uas_columbus(columbus, work)[0].markdown(machine(), heading=False)]
-    else:
-        lines += [f"(`{columbus}` not found on this machine: the real-data rows were not regenerated.)", ""]
-    return lines
+    data = default_data()
+    columbus = data / "uas-columbus"
+    crosslines, notes = {}, []
+    for name in ("ilkeston", "brighton-beach"):
+        if not (data / name).is_dir():
+            notes.append(f"`{data / name}` not found on this machine: no {name} column.")
+            continue
+        try:
+            crosslines[name] = crossline_flight(data / name, work / "reid")
+            notes.append(crossline_summary(name, crosslines[name]))
+        except NoGroundTruth as e:
+            notes.append(f"`{name}`: no cross-line truth, so no column: {e}.")
+    start = time.perf_counter()
+    table = backbone_table(list(BACKBONES), columbus if columbus.is_dir() else None, setup, crosslines, max_cars=300)
+    seconds = time.perf_counter() - start
+    return ["## Re-identification: the Omni-Modeler against baselines", "",
+            f"`python -m keyregion.bench.reid --backbones {','.join(BACKBONES)} --paper SETUP --max-cars 300 "
+            "--columbus uas-columbus --crossline ilkeston --crossline brighton-beach` "
+            f"({seconds / 60:.0f} min on this machine). Top-1 re-identification with the Omni-Modeler's defaults "
+            "(32 letters, 256 words, soft histograms + HSV block, crops at 0.05 m/px, long axis horizontal, "
+            "brighter half left) on each backbone, fitted on each protocol's own crops without labels; the last "
+            f"row is the HSV colour histogram alone. Shipped default: `{DEFAULT_BACKBONE}`.", "",
+            "- **uas-columbus** (real, evaluation only): per sequence, gallery = every tracked car of the first "
+            "frame, queries = the same tracks in the last frame, as they are, turned 180° and turned by a seeded "
+            "random angle about the box (two sequences pooled).",
+            "- **sim**: `kr-sim paper` (seed 0); gallery = the mapping flight fp1_300ft, 2 views per car, 300 "
+            "mapped cars drawn at random (seed 0); queries = each car's most central view in fp2_200ft / fp2_300ft "
+            "(another path, heading and height); 1-NN over the gallery views.",
+            "- **cross-line** (real photo surveys): photos imported at ~0.1 m/px, the built-in detector's whole "
+            "cars projected to the ground by the self-calibrated telemetry georeference (`kr-map --georef "
+            "telemetry`'s poses); per flight line, gallery = every car of the other lines (sightings within "
+            f"{CROSS_LINE_M:g} m of a car's running centre are that car), queries = the line's sightings within "
+            f"{CROSS_LINE_M:g} m of exactly one gallery car and no other within {CROSS_LINE_MARGIN_M:g} m. The truth "
+            "comes from the georeference only, never from appearance; some 'cars' are the detector's false "
+            "detections (garden beds, roofs) that it finds again from the other line, which is what kr-locate "
+            "matches too. Fitted on all the flight's crops.",
+            "- **ms/crop**: the Omni-Modeler's transform of 128 canonical crops (simulator gallery) on this "
+            "machine's CPU, 2 torch threads, backbone + letters + words + colour; cutting the crops not counted.",
+            "- **words only**: the same sentences without the HSV block (the word histograms alone), which is "
+            "where the backbones differ.",
+            "", format_table(table.rows), "", *notes, "",
+            "Paired: of the queries one backbone gets right and the other wrong, how many each way (a gap of a "
+            "few queries is noise).", "", *(f"- {line}" for line in table.paired(DEFAULT_BACKBONE)), ""]
 
 
 def mavlink_section(work: Path) -> list[str]:
@@ -340,24 +372,45 @@ def mavlink_section(work: Path) -> list[str]:
     return lines + [""]
 
 
-def ilkeston_section(work: Path) -> list[str]:
-    """Real DJI photos: self-calibrated telemetry georeferencing and key-region localization (kr-eval real)."""
-    from keyregion.bench.ilkeston import SPLITS, split_tag
-    from keyregion.bench.ilkeston import ilkeston_section as section
+def _cross_line(prefix: str, cross) -> list[str]:
+    """A data set's split table, then kr-locate's track and error pictures of each split (copied to docs/img)."""
+    heads, cells = [], {"track": [], "errors": []}
+    for run in cross.runs:
+        heads.append(f"line {run.split.target} from lines {' + '.join(map(str, run.split.mapped))}")
+        for kind, made in run.pictures.items():
+            name = f"{prefix}_line{run.split.target}_{kind}.png"
+            shutil.copy(made, IMG / name)
+            cells[kind].append(f"![{name}](img/{name})")
+    return [f"### {cross.table.title}", "", *cross.table.markdown(machine(), heading=False),
+            "| " + " | ".join(heads) + " |", "|---" * len(heads) + "|",
+            *("| " + " | ".join(row) + " |" for row in cells.values()), ""]
 
-    lines = section(default_data() / "ilkeston", work / "ilkeston")
-    pictures = {"all_identities.png": ("ilkeston_identities.png", "identities of all 20 photos (self-calibrated)")}
-    pictures |= {f"{split_tag(mapped, target)}_track.png": (f"ilkeston_line{target}_track.png",
-                                                           f"line {target} localized from lines "
-                                                           f"{' + '.join(map(str, mapped))}")
-                 for mapped, target in SPLITS}
-    for made, (name, _) in pictures.items():
-        shutil.copy(work / "ilkeston" / made, IMG / name)
-    return ["## Real flight: ilkeston (DJI Mini 2 photos, camera attitude not recorded)", "",
-            "Command: `kr-eval real OUT --only ilkeston` (the steps below are what it runs). "
-            f"Machine: {machine()}.", "", *lines,
-            "| " + " | ".join(caption for _, caption in pictures.values()) + " |", "|---" * len(pictures) + "|",
-            "| " + " | ".join(f"![{name}](img/{name})" for name, _ in pictures.values()) + " |", ""]
+
+def real_flights_section(work: Path) -> list[str]:
+    """Real photo surveys, one line localized from the others as a user runs it (kr-eval real): ilkeston
+    (every line, and its self-calibration) and brighton-beach (the reverse line), with kr-locate's pictures."""
+    from keyregion.bench.brighton import brighton_parts
+    from keyregion.bench.ilkeston import ilkeston_parts
+
+    lines = ["## Real flights: a line localized from the others (ilkeston, brighton-beach)", "",
+             "Command: `kr-eval real OUT --only ilkeston,brighton-beach` (the steps below are what it runs). "
+             f"Machine: {machine()}.", "",
+             "The README's \"Your own flight\" steps on real photo surveys: `kr-import photos --max-width N` (about "
+             "0.1 m/px), `kr-map --georef telemetry` on the mapping lines, `kr-locate --k 1 --level-from-overlaps` on "
+             "another line with its GPS blanked, truth = the photos' EXIF GPS.", ""]
+    ilkeston, brighton = default_data() / "ilkeston", default_data() / "brighton-beach"
+    if ilkeston.is_dir():
+        calibration, cross = ilkeston_parts(ilkeston, work / "ilkeston")
+        shutil.copy(work / "ilkeston" / "all_identities.png", IMG / "ilkeston_identities.png")
+        lines += [*calibration, "Identities of all 20 photos (self-calibrated):", "",
+                  "![ilkeston_identities.png](img/ilkeston_identities.png)", "", *_cross_line("ilkeston", cross)]
+    else:
+        lines += [f"(`{ilkeston}` not found on this machine: this part was not regenerated.)", ""]
+    if brighton.is_dir():
+        lines += _cross_line("brighton", brighton_parts(brighton, work / "brighton-beach"))
+    else:
+        lines += [f"(`{brighton}` not found on this machine: this part was not regenerated.)", ""]
+    return lines
 
 
 def keypoints_section(work: Path) -> list[str]:
@@ -402,7 +455,7 @@ def quick_section(work: Path) -> list[str]:
 
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
-            "keypoints": keypoints_section, "satellite": satellite_section, "ilkeston": ilkeston_section,
+            "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section}
 
 

@@ -76,7 +76,8 @@ def real(out, data, only, overwrite, _quiet, as_json) -> None:
     names = pick(only, [c.name for c in CHECKS], "check")
     data = data or default_data()
     if not data.is_dir():
-        raise InputError(f"{data}: no such data folder; pass --data DIR or set KEYREGION_DATA")
+        raise InputError(f"{data}: no such data folder; get the data with kr-data fetch NAME (kr-data list "
+                         "names them), or pass --data DIR")
 
     def make(work: Path, steps: Steps) -> tuple[list, dict]:
         parts, status = run_checks(data, work, names, steps)

@@ -54,17 +54,26 @@ def import_() -> None:
 @fx_option
 @click.option("--sensor-width-mm", type=click.FloatRange(min=0, min_open=True),
               help="Sensor width for fx from the EXIF focal length (instead of the 35 mm equivalent).")
+@click.option("--ground-alt-m", type=float, metavar="M",
+              help="Photos without an XMP height: the ground's elevation, so alt_m = EXIF GPSAltitude - M "
+                   "(M in GPSAltitude's datum).")
+@click.option("--takeoff-alt-m", type=float, metavar="M",
+              help="Photos without an XMP height: the take-off point's GPSAltitude, so alt_m = GPSAltitude - M "
+                   "(height above take-off).")
 @output_options
-def photos(src, out, max_width, fx, sensor_width_mm, overwrite, quiet, as_json) -> None:
-    """Drone photos in DIR (EXIF GPS, time, lens; DJI XMP height and attitude) → flight folder OUT.
+def photos(src, out, max_width, fx, sensor_width_mm, ground_alt_m, takeoff_alt_m, overwrite, quiet, as_json) -> None:
+    """Drone photos in DIR (EXIF GPS, time, lens; XMP height, DJI XMP attitude) → flight folder OUT.
 
     fx comes from --fx, else the focal length over --sensor-width-mm, else the 35 mm
-    equivalent (fx = f35 / 36 × width), else the sensor width of a known DJI model. For the
-    car detector (~0.1 m/px) DJI Mini 2 photos at ~110 m (4000 px, 4 cm/px) want
-    --max-width 1600.
+    equivalent (fx = f35 / 36 × width), else the sensor width of a known DJI model. The
+    height is DJI's RelativeAltitude or the Pix4D-style Camera:AboveGroundAltitude (Parrot),
+    else EXIF GPSAltitude less --ground-alt-m or --takeoff-alt-m; without an attitude the
+    heading follows the GPS track and the camera is taken as nadir. For the car detector
+    (~0.1 m/px) DJI Mini 2 photos at ~110 m (4000 px, 4 cm/px) want --max-width 1600.
     """
     _report(import_photos(src, out, max_width=max_width, fx=fx, sensor_width_mm=sensor_width_mm,
-                          overwrite=overwrite, progress=not quiet), as_json)
+                          ground_alt_m=ground_alt_m, takeoff_alt_m=takeoff_alt_m, overwrite=overwrite,
+                          progress=not quiet), as_json)
 
 
 @import_.command()

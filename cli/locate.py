@@ -17,13 +17,15 @@ from keyregion.errors import InputError
 from keyregion.filtering import FilterConfig
 from keyregion.flight import Flight, frame_name, read_truth
 from keyregion.geo import ReferenceMap
-from keyregion.localization import KEY_REGION, LocateConfig, build_localizer, locate_flight, localizer_modes, stage_seconds
+from keyregion.localization import (KEY_REGION, ChainConfig, LocateConfig, build_localizer, locate_flight,
+                                    localizer_modes, stage_seconds)
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
 from keyregion.plots import plot_errors, plot_track
 from keyregion.registration import registrar_engines
 from keyregion.tracks import track_summary, with_errors, write_geojson, write_gpx, write_track_csv
 
-from ._common import detections_option, detector_options, entry_point, json_option, overwrite_option, quiet_option, report
+from ._common import (detections_option, detector_options, entry_point, json_option, overwrite_option, quiet_option,
+                      report)
 
 _defaults = LocateConfig()
 
@@ -64,6 +66,10 @@ def _latlon(ctx, param, value):
 @click.option("--level-from-overlaps", is_flag=True,
               help="Measure each frame's camera pitch/roll from its overlap with the next frames (for cameras "
                    "whose attitude is not logged, e.g. DJI photos with gimbal 0.00); uses no GPS.")
+@click.option("--chain-frames", default=_defaults.chain.frames, show_default=True,
+              help="Where a frame's own cars give no pose, solve it with the matches of this many consecutive "
+                   "frames (carried over by the frame-to-frame homography); for photo surveys that see each car "
+                   "once or twice. 1: each frame alone.")
 @click.option("--init", "init_latlon", callback=_latlon, help="Rough start position LAT,LON (else a global search).")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
@@ -79,8 +85,8 @@ def _latlon(ctx, param, value):
 @quiet_option
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k,
-           prob_threshold, level_from_overlaps, init_latlon, coast_s, mavlink_url, mavlink_profile, realtime, detector,
-           detections_path, backbone_weights, overwrite, quiet, as_json) -> None:
+           prob_threshold, level_from_overlaps, chain_frames, init_latlon, coast_s, mavlink_url, mavlink_profile,
+           realtime, detector, detections_path, backbone_weights, overwrite, quiet, as_json) -> None:
     output = output or Path(f"{Path(flight_path).name}_track.csv")
     if output.exists() and not overwrite:
         raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
@@ -91,7 +97,8 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
     ref_map = ReferenceMap.open(map_path) if map_path else None
     dictionary = IdentityDictionary.load(dictionary_path) if dictionary_path and mode == KEY_REGION else None
     localizer = build_localizer(mode, flight.camera, dictionary=dictionary, ref_map=ref_map, index=index_path,
-                                config=LocateConfig(k=k, prob_threshold=prob_threshold), fallback=fallback,
+                                config=LocateConfig(k=k, prob_threshold=prob_threshold,
+                                                    chain=ChainConfig(frames=chain_frames)), fallback=fallback,
                                 engine_options=None if weights_path is None else {"weights": str(weights_path)},
                                 backbone_weights=backbone_weights, progress=not quiet)
     source = detection_source([frame_name(f) for f in flight.frames], detector, detections_path) \

@@ -15,13 +15,18 @@ must project to one ground point from both. So
    the ground distance between the two projections of every inlier, with a weak prior
    toward the logged heading and attitude, plus one global ground-height offset (the
    take-off point is not the ground level; for a nadir camera this is the same unknown as
-   a focal-length scale, so only one of the two is fitted).
+   a focal-length scale, so only one of the two is fitted) with a prior toward the logged
+   height that only a flight's own evidence overcomes.
 
 Two attitude models are fitted — free heading, pitch and roll per frame, or a heading per
 frame with one mount tilt per flight line — each on one half of every pair's inliers and
 scored on the other half; the better one by that held-out figure is refitted on all. The
 result is plain data (`Calibration`), and `Calibration.apply` turns it into refined
-telemetry rows that `--georef telemetry` poses its cameras from.
+telemetry rows that `--georef telemetry` poses its cameras from — unless the result is
+implausible or pointless (`Calibration.reason`: a ground more than `MAX_SCALE_CHANGE` of
+the logged height away, logged poses that already agree to within the GPS's own noise, or a
+held-out figure no better than theirs), when the logged poses are kept: self-calibration
+must never make a flight worse than its log.
 """
 
 from __future__ import annotations
@@ -48,7 +53,9 @@ from .matchers import MATCHERS, Features, Matcher, make_matcher
 from .robust import fit_homography
 
 MODELS = ("frame", "line")
-MAX_SCALE_CHANGE = 0.2  # of the logged height; see `Calibration.warnings`
+MAX_SCALE_CHANGE = 0.2  # of the logged height: beyond it a fit is not used, see `Calibration.reason`
+GPS_NOISE_M = 1.0  # logged poses that agree to better than this (held-out median) are left as they are
+HORIZON_PENALTY_M = 1e6  # every residual of a trial pose that sees a matched point above the horizon
 
 
 @dataclass(frozen=True)
@@ -60,7 +67,12 @@ class CalibrationConfig:
     threshold in ground metres (turned into pixels by the logged height), which keeps roofs
     (a few metres of parallax between lines) out of the ground-plane inliers. The heading
     prior of 15° is weak against hundreds of matches but keeps a frame with few matches
-    from spinning; pitch and roll have a still weaker 30° prior toward the log. `engine`
+    from spinning; pitch and roll have a still weaker 30° prior toward the log.
+    `ground_sigma` 0.02: the ground offset's prior toward the logged height, as a share of
+    it. Photos of lines flown both ways fix the ground to centimetres (ilkeston: +16.4 ±
+    0.07 m, unmoved by this prior), while frames that move a few pixels each (uas-columbus)
+    barely see it: there the free offset drifted 26 m for 1 cm of held-out residual, which
+    kr-locate then refuses as a height 25 % off its barometer. `engine`
     names the keypoint engine photos are matched with (`keyregion.matchers.MATCHERS`), at
     most `max_features` per photo and seeded by `seed` where it draws random numbers.
     """
@@ -73,6 +85,7 @@ class CalibrationConfig:
     heading_sigma_deg: float = 15.0
     attitude_sigma_deg: float = 30.0
     max_angle_deg: float = 40.0
+    ground_sigma: float = 0.02
     loss: str = "soft_l1"
     f_scale_m: float = 1.0
     models: tuple[str, ...] = MODELS
@@ -129,6 +142,12 @@ class Figures:
     within: Consistency
 
 
+def figure_of_merit(f: Figures) -> float:
+    """The figure a fit is judged by: the opposite-line median where there are such pairs (they
+    see an attitude error twice over), else the same-direction one."""
+    return f.opposite.median_m if f.opposite.matches else f.within.median_m
+
+
 @dataclass(frozen=True)
 class FrameAttitude:
     """One frame's refined camera attitude (degrees) and its own match disagreement (m)."""
@@ -149,7 +168,9 @@ class Calibration:
 
     `ground_offset_m` is how far the ground lies above the height reference of `alt_m`
     (for a nadir camera the same as a focal scale of `focal_scale`); its 1-sigma from the
-    fit's covariance says whether it was determined at all.
+    fit's covariance says whether it was determined at all, beside the prior's
+    `ground_prior_sigma_m`. `logged_held_out` scores the logged poses on the held-out half,
+    the figure a fit must beat to be used.
     """
 
     model: str
@@ -163,36 +184,64 @@ class Calibration:
     before: Figures
     after: Figures
     held_out: dict[str, Figures]
+    logged_held_out: Figures
+    ground_prior_sigma_m: float
+
+    @property
+    def reason(self) -> str:
+        """Why the fit is not used ('' when it is). A ground far from the log means the GPS steps and
+        the image motion disagree about scale (a wrong focal length, or a GPS track interpolated from
+        a log), and kr-locate would later refuse every fix whose height is 25 % off its barometer.
+        Logged poses that agree to within `GPS_NOISE_M` leave nothing the overlaps can tell from the
+        GPS's own error, which the fit holds fixed and would turn into attitude (uas-columbus: 0.4 m
+        "refined" to 0.05 m, while kr-locate's fixes moved from 0.1 m to 0.4 m off the log). A
+        held-out figure no better than the log's means the fit learnt nothing the log lacked."""
+        if abs(self.focal_scale - 1.0) > MAX_SCALE_CHANGE:
+            return (f"it put the ground {self.ground_offset_m:+.1f} m from the logged height (focal scale "
+                    f"{self.focal_scale:.2f}, outside {1 - MAX_SCALE_CHANGE:.2f}-{1 + MAX_SCALE_CHANGE:.2f}): the GPS "
+                    f"steps and the image motion disagree by more than {MAX_SCALE_CHANGE:.0%}; check the camera's "
+                    "focal length (flight.json)")
+        fitted, logged = figure_of_merit(self.held_out[self.model]), figure_of_merit(self.logged_held_out)
+        if logged < GPS_NOISE_M:
+            return (f"the logged poses already agree to {logged:.2f} m on held-out matches (median), within the "
+                    f"GPS's own noise ({GPS_NOISE_M:g} m), which the overlaps cannot tell from an attitude error")
+        if not fitted < logged:
+            return f"its held-out median {fitted:.2f} m is no better than the logged poses' {logged:.2f} m"
+        return ""
+
+    @property
+    def used(self) -> bool:
+        """Whether `apply` refines rows (else the logged poses stand)."""
+        return not self.reason
 
     def apply(self, row: TelemetryRow) -> TelemetryRow:
-        """A telemetry row with its refined attitude and height (a frame not calibrated as logged)."""
+        """A telemetry row with its refined attitude and height; as logged where the fit is not used
+        or did not see the frame."""
         f = next((f for f in self.frames if f.frame == row.frame), None)
-        if f is None or row.alt_m is None:
+        if not self.used or f is None or row.alt_m is None:
             return row
         return replace(row, heading_deg=f.heading_deg, pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
                        alt_m=row.alt_m - self.ground_offset_m)
 
     @property
     def warnings(self) -> list[str]:
-        """A ground offset far from the log means the GPS steps and the image motion disagree about
-        scale (a wrong focal length, or a GPS track interpolated from a log): kr-locate would later
-        refuse every fix whose height is 25 % off its barometer, so say it now."""
-        if abs(self.focal_scale - 1.0) <= MAX_SCALE_CHANGE:
+        """The one line kr-map warns with when the fit is not used."""
+        if self.used:
             return []
-        return [f"self-calibration put the ground {self.ground_offset_m:+.1f} m from the logged height (scale "
-                f"{self.focal_scale:.2f}): the GPS steps and the image motion disagree by more than "
-                f"{MAX_SCALE_CHANGE:.0%}; check the camera's focal length (flight.json) or pass --no-self-calibrate"]
+        return [f"self-calibration not used, the logged poses are (as with --no-self-calibrate): {self.reason}"]
 
     def summary(self) -> dict:
         """JSON-ready figures for kr-map's summary."""
         def fig(f: Figures) -> dict:
             return {k: {key: round(v, 2) for key, v in c.items()} for k, c in asdict(f).items()}
-        return {"model": self.model, "pairs": self.pairs, "opposite_pairs": self.opposite_pairs,
-                "matches": self.matches, "frames": len(self.frames),
+        return {"used": self.used, "reason": self.reason, "model": self.model, "pairs": self.pairs,
+                "opposite_pairs": self.opposite_pairs, "matches": self.matches, "frames": len(self.frames),
                 "ground_offset_m": round(self.ground_offset_m, 2),
                 "ground_offset_sigma_m": round(self.ground_offset_sigma_m, 3),
+                "ground_prior_sigma_m": round(self.ground_prior_sigma_m, 2),
                 "focal_scale": round(self.focal_scale, 3), "before": fig(self.before), "after": fig(self.after),
-                "held_out": {k: fig(v) for k, v in self.held_out.items()}}
+                "held_out": {k: fig(v) for k, v in self.held_out.items()},
+                "logged_held_out": fig(self.logged_held_out)}
 
 
 # -- geometry (pure functions) ------------------------------------------------------------------
@@ -273,11 +322,11 @@ class _Layout:
                                roll_deg=p.roll_deg + dr, height_m=p.height_m - dz))
         return out
 
-    def prior_sigmas(self, config: CalibrationConfig) -> np.ndarray:
-        """1-sigma of each angle's prior toward the log (the ground offset has none)."""
-        f = self.n_frames
-        sig = np.full(self.size - 1, config.attitude_sigma_deg)
-        sig[:f] = config.heading_sigma_deg
+    def prior_sigmas(self, config: CalibrationConfig, ground_sigma_m: float) -> np.ndarray:
+        """1-sigma of each unknown's prior toward the log: the angles', then the ground offset's."""
+        sig = np.full(self.size, config.attitude_sigma_deg)
+        sig[:self.n_frames] = config.heading_sigma_deg
+        sig[-1] = ground_sigma_m
         return sig
 
 
@@ -288,31 +337,40 @@ def _observations(matches: Sequence[PairMatches]) -> tuple[np.ndarray, np.ndarra
     return frames.astype(int), uv, len(uv) // 2
 
 
+def ground_prior_sigma(config: CalibrationConfig, logged: Sequence[Pose]) -> float:
+    """The ground offset prior's 1-sigma in metres: `ground_sigma` of the median logged height."""
+    return config.ground_sigma * float(np.median([p.height_m for p in logged]))
+
+
 def fit_attitudes(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray, matches: Sequence[PairMatches],
                   model: str, config: CalibrationConfig = CalibrationConfig()) -> tuple[list[Pose], float, float]:
     """Refined poses, the ground offset (m) and its 1-sigma, with positions held fixed.
 
     Residuals: the east/north disagreement of each match's two projections (metres, robust
-    loss), then each angle's offset from the log over its prior sigma.
+    loss), then each angle's and the ground offset's departure from the log over its prior
+    sigma.
     """
     layout = _Layout(model, len(logged), np.asarray(lines, int))
     frames, uv, n = _observations(matches)
     groups = [(f, np.flatnonzero(frames == f)) for f in np.unique(frames)]
-    sigmas = layout.prior_sigmas(config)
+    sigmas = layout.prior_sigmas(config, ground_prior_sigma(config, logged))
 
     def residuals(x: np.ndarray) -> np.ndarray:
         poses = layout.poses(x, logged)
         ground = np.empty_like(uv)
-        for f, idx in groups:
-            ground[idx] = image_to_ground(camera, poses[f], uv[idx])
-        return np.concatenate([(ground[:n] - ground[n:]).ravel(), x[:-1] / sigmas])
+        try:
+            for f, idx in groups:
+                ground[idx] = image_to_ground(camera, poses[f], uv[idx])
+        except ValueError:  # a trial step tilted a matched point above the horizon: make it costly, so it is refused
+            return np.full(2 * n + layout.size, HORIZON_PENALTY_M)
+        return np.concatenate([(ground[:n] - ground[n:]).ravel(), x / sigmas])
 
-    sparsity = lil_matrix((2 * n + layout.size - 1, layout.size), dtype=int)
+    sparsity = lil_matrix((2 * n + layout.size, layout.size), dtype=int)
     for row, (fa, fb) in enumerate(zip(frames[:n], frames[n:])):
         cols = sorted(set(layout.columns(fa)) | set(layout.columns(fb)))
         sparsity[2 * row, cols] = 1
         sparsity[2 * row + 1, cols] = 1
-    for k in range(layout.size - 1):
+    for k in range(layout.size):
         sparsity[2 * n + k, k] = 1
     bound = np.full(layout.size, config.max_angle_deg)
     bound[-1] = 0.5 * min(p.height_m for p in logged)
@@ -341,8 +399,7 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
     fit_half, test_half = _halves(matches)
     held_out = {model: figures(camera, fit_attitudes(camera, logged, lines, fit_half, model, config)[0], test_half)
                 for model in config.models}
-    score = lambda f: f.opposite.median_m if f.opposite.matches else f.within.median_m
-    model = min(config.models, key=lambda m: score(held_out[m]))
+    model = min(config.models, key=lambda m: figure_of_merit(held_out[m]))
     poses, offset, sigma = fit_attitudes(camera, logged, lines, matches, model, config)
     before_d, after_d = match_distances(camera, logged, matches), match_distances(camera, poses, matches)
     frames = []
@@ -357,7 +414,8 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
     return Calibration(model, tuple(frames), offset, sigma, (alt - offset) / alt, len(matches),
                        sum(is_opposite(logged[m.a].heading_deg, logged[m.b].heading_deg) for m in matches),
                        sum(len(m.uv_a) for m in matches), figures(camera, logged, matches),
-                       figures(camera, poses, matches), held_out)
+                       figures(camera, poses, matches), held_out, figures(camera, logged, test_half),
+                       ground_prior_sigma(config, logged))
 
 
 # -- images → matches ---------------------------------------------------------------------------

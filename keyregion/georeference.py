@@ -107,7 +107,9 @@ class Georeferencer:
     """Georeferences the frames of one flight in order, by keypoints or by telemetry.
 
     The telemetry way poses each camera from its row, refined by a `calibration` where one
-    was made (`calibration.py`: the unlogged camera attitude, from overlapping frames).
+    was made (`calibration.py`: the unlogged camera attitude, from overlapping frames) and
+    found plausible; one that was not (`Calibration.used` False) is kept for kr-map's summary
+    while the logged poses stand.
     The keypoint way tracks: each frame is searched around the last registered one (see
     `IndexRegistrar.register`), with a cold start over the whole map first and after a loss; the
     frame's ground resolution comes from the logged height where there is one (a barometer
@@ -146,7 +148,8 @@ def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | No
                          calibrate: CalibrationConfig | None = None, engine: str = "sift") -> Georeferencer:
     """The georeferencer kr-map uses for `flight`: keypoints of `engine` against `ref_map` (its
     index loaded from `index_path`, or built and saved there), or telemetry in a frame at the
-    first GPS fix, self-calibrated by `calibrate` where that is given and frames overlap."""
+    first GPS fix, self-calibrated by `calibrate` where that is given and frames overlap (an
+    implausible fit falls back to the logged poses, see `Calibration.reason`)."""
     if method == "keypoints":
         if ref_map is None:
             raise InputError("--georef keypoints needs a reference map (--map MAP); without one use --georef telemetry")

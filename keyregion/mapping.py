@@ -55,7 +55,7 @@ class MappingConfig:
     support_margin_px: float = 30.0     # "in view": this far inside the frame (a whole car fits)
     views_per_identity: int = 4         # encoded sightings per identity
     edge_margin_px: float = 2.0         # boxes this close to the frame border are cut cars
-    encoder: dict = field(default_factory=dict)  # OmniModeler parameters (its defaults otherwise)
+    encoder: dict = field(default_factory=dict)  # OmniModeler parameters, e.g. backbone (its defaults otherwise)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_threshold <= 1.0:

@@ -13,6 +13,8 @@ import pytest
 
 from keyregion.calibration import (
     CalibrationConfig,
+    Consistency,
+    Figures,
     PairMatches,
     calibrate_matches,
     flight_lines,
@@ -32,6 +34,7 @@ from keyregion.flight import (
     write_rows,
 )
 from keyregion.geo import LocalFrame
+from keyregion.cli.map import calibration_line
 from keyregion.georeference import Georeferencer, flight_georeferencer
 from tests.test_registration import _texture
 
@@ -55,18 +58,20 @@ def _truth_and_log() -> tuple[list[Pose], list[Pose]]:
     return truth, log
 
 
-def _matches(truth: list[Pose], log: list[Pose], seed: int = 1) -> list[PairMatches]:
+def _matches(truth: list[Pose], log: list[Pose], seed: int = 1, camera: Intrinsics = CAMERA,
+             ground_box: tuple[list[float], list[float]] = ([-80.0, -80.0], [130.0, 180.0]),
+             per_pair: int = 200) -> list[PairMatches]:
     """Ground points seen by both true cameras of each overlapping pair, at their true pixels
     plus 0.3 px of noise."""
     rng = np.random.default_rng(seed)
-    ground = rng.uniform([-80.0, -80.0], [130.0, 180.0], (6000, 2))
+    ground = rng.uniform(*ground_box, (6000, 2))
     out = []
-    for a, b in overlapping_pairs(CAMERA, log, 0.1):
-        uv = [ground_to_image(CAMERA, truth[k], ground) for k in (a, b)]
-        inside = np.all([(p[:, 0] > 0) & (p[:, 0] < CAMERA.width) & (p[:, 1] > 0) & (p[:, 1] < CAMERA.height)
+    for a, b in overlapping_pairs(camera, log, 0.1):
+        uv = [ground_to_image(camera, truth[k], ground) for k in (a, b)]
+        inside = np.all([(p[:, 0] > 0) & (p[:, 0] < camera.width) & (p[:, 1] > 0) & (p[:, 1] < camera.height)
                          for p in uv], axis=0)
         if inside.sum() >= 30:
-            noisy = [p[inside][:200] + rng.normal(0.0, 0.3, p[inside][:200].shape) for p in uv]
+            noisy = [p[inside][:per_pair] + rng.normal(0.0, 0.3, p[inside][:per_pair].shape) for p in uv]
             out.append(PairMatches(a, b, *noisy))
     return out
 
@@ -127,9 +132,68 @@ def test_self_calibration_recovers_the_unlogged_tilt_heading_and_ground_height(s
 
 def test_a_ground_far_from_the_logged_height_is_warned_about(synthetic):
     cal = synthetic[3]
-    assert cal.warnings == []  # 8 m of 100 m
+    assert cal.warnings == [] and cal.used  # 8 m of 100 m
     far = replace(cal, ground_offset_m=26.0, focal_scale=0.717)
     assert "disagree by more than 20%" in far.warnings[0] and "--no-self-calibrate" in far.warnings[0]
+
+
+CREEP_CAMERA = Intrinsics.from_fov(960, 540, 73.7)
+
+
+def _creeping_line(attitude_error_deg: float = 2.0) -> tuple[list[TelemetryRow], list[Pose], list[PairMatches]]:
+    """Video-like frames (uas-columbus): one line at 92 m whose camera really moves 0.7 m per frame
+    while the (interpolated) GPS log says 0.5 m; pitch, roll and heading off the log by about
+    `attitude_error_deg`."""
+    rng = np.random.default_rng(5)
+    off = lambda: rng.normal(0.0, attitude_error_deg)
+    truth = [Pose(0.3 * k, 0.7 * k, 92.0, 75.0 - 0.5 * k + off(), off(), off()) for k in range(5)]
+    log = [Pose(0.3 * k * 0.5 / 0.7, 0.5 * k, 92.0, 75.0 - 0.5 * k) for k in range(5)]
+    matches = _matches(truth, log, 6, CREEP_CAMERA, ([-70.0, -50.0], [70.0, 55.0]), per_pair=120)
+    return _rows(log), log, matches
+
+
+def test_the_ground_prior_holds_a_ground_the_overlaps_barely_see():
+    """Frames a few pixels apart cannot tell a ground 40 m nearer from a pitch of a fraction of a
+    degree: unconstrained the fit drifts there (kr-locate would then refuse every fix), while the
+    prior toward the logged height keeps it within a few metres and the fit is still used."""
+    rows, log, matches = _creeping_line()
+    free = calibrate_matches(CREEP_CAMERA, rows, log, matches, CalibrationConfig(models=("frame",), ground_sigma=1e9))
+    assert free.ground_offset_m > 25.0 and not free.used and "focal scale" in free.reason
+    held = calibrate_matches(CREEP_CAMERA, rows, log, matches, CalibrationConfig(models=("frame",)))
+    assert abs(held.ground_offset_m) < 5.0 and held.used and held.warnings == []
+    assert held.ground_prior_sigma_m == pytest.approx(0.02 * 92.0)
+    assert held.held_out["frame"].within.median_m < held.logged_held_out.within.median_m / 3
+
+
+def test_logged_poses_that_agree_within_the_gps_noise_are_left_alone():
+    rows, log, matches = _creeping_line(attitude_error_deg=0.1)
+    cal = calibrate_matches(CREEP_CAMERA, rows, log, matches, CalibrationConfig(models=("frame",)))
+    assert cal.logged_held_out.within.median_m < 1.0 and cal.held_out["frame"].within.median_m < 0.2
+    assert not cal.used and "within the GPS's own noise" in cal.reason and cal.apply(rows[1]) == rows[1]
+
+
+def test_an_implausible_fit_falls_back_to_the_logged_poses_and_says_so():
+    rows, log, matches = _creeping_line()
+    cal = calibrate_matches(CREEP_CAMERA, rows, log, matches, CalibrationConfig(models=("line",)))
+    assert cal.ground_offset_m > 0.2 * 92.0 and not cal.used  # one tilt per line can only explain it by scale
+    assert cal.apply(rows[2]) == rows[2]  # the logged pose stands
+    summary = cal.summary()
+    assert summary["used"] is False and "outside 0.80-1.20" in summary["reason"]
+    assert cal.warnings == ["self-calibration not used, the logged poses are (as with --no-self-calibrate): "
+                            + cal.reason]
+    georef = Georeferencer("telemetry", CREEP_CAMERA, ORIGIN, calibration=cal)(rows[2])
+    logged = Georeferencer("telemetry", CREEP_CAMERA, ORIGIN)(rows[2])
+    np.testing.assert_allclose(georef.image_to_ground, logged.image_to_ground)
+    assert "not used, poses as logged" in calibration_line(cal)
+
+
+def test_a_fit_no_better_than_the_log_on_held_out_matches_is_not_used(synthetic):
+    cal = synthetic[3]
+    assert cal.used and "held-out" not in cal.reason
+    fit, log = (Figures(Consistency(500, m, 2 * m), Consistency(500, m, 2 * m)) for m in (3.0, 2.5))
+    worse = replace(cal, held_out={cal.model: fit}, logged_held_out=log)  # the log did better than the fit
+    assert not worse.used and worse.reason == "its held-out median 3.00 m is no better than the logged poses' 2.50 m"
+    assert worse.apply(_rows(synthetic[1])[2]) == _rows(synthetic[1])[2]
 
 
 def test_self_calibration_is_deterministic(synthetic):
@@ -183,7 +247,7 @@ def test_ilkeston_photos_at_800_px_agree_to_a_metre_after_self_calibration(tmp_p
     write_rows(tmp_path / "telemetry.csv", tel, TELEMETRY_COLUMNS)
     write_metadata(tmp_path, Intrinsics(800, 450, 554.0, 554.0, 400.0, 225.0), 0.2, "ilkeston", "")
     cal = flight_georeferencer("telemetry", Flight.open(tmp_path), calibrate=CalibrationConfig()).calibration
-    assert cal is not None and cal.opposite_pairs >= 10
+    assert cal is not None and cal.opposite_pairs >= 10 and cal.used
     assert cal.before.opposite.median_m > 20.0
     held = cal.held_out[cal.model].opposite
     assert held.median_m <= 1.0 and held.p90_m <= 2.0

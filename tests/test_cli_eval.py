@@ -105,7 +105,7 @@ def test_the_real_check_list_skips_a_check_whose_folder_is_missing(tmp_path):
 
 def test_the_real_checks_are_named_once_each():
     names = [c.name for c in real.CHECKS]
-    assert names == ["cats-vehicles", "uas-columbus", "ilkeston", "uav-satellite-pairs"]
+    assert names == ["cats-vehicles", "uas-columbus", "ilkeston", "brighton-beach", "uav-satellite-pairs"]
     assert len({c.folder for c in real.CHECKS}) == len(names)
 
 
@@ -117,7 +117,7 @@ def test_real_writes_its_page_and_json_summary_with_every_check_skipped(tmp_path
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["checks"].values()) == {"skipped: no data folder"}
     md = (tmp_path / "out" / "tables.md").read_text()
-    assert md.startswith("# kr-eval real") and md.count("skipped, no data folder") == 4
+    assert md.startswith("# kr-eval real") and md.count("skipped, no data folder") == len(real.CHECKS)
 
 
 @pytest.mark.parametrize("args, says", [

@@ -1,4 +1,4 @@
-"""The re-identification encoder: VGG-11 weights, the Omni-Modeler estimator, canonical crops."""
+"""The re-identification encoder: backbones and their weights, the Omni-Modeler estimator, canonical crops."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import pytest
 import torch
 from sklearn.base import clone
 
-from keyregion.encoders import OmniModeler, load_vgg11, prepare_crop, random_vgg11
+from keyregion.encoders import BACKBONES, Crop, OmniModeler, load_backbone, load_vgg11, prepare_crop, random_vgg11
+from keyregion.encoders.backbones import backbone_class
 from keyregion.encoders.vgg import TAPS
 from keyregion.errors import InputError
 
@@ -159,3 +160,112 @@ def test_finer_crop_is_resampled_to_the_target_ground_resolution():
     assert coarse.image.shape == fine.image.shape == (64, 128, 3)
     diff = np.abs(coarse.image.astype(float) - fine.image.astype(float)).mean()
     assert diff < 12 and abs(coarse.angle_deg - fine.angle_deg) < 5
+
+
+# -- backbones ------------------------------------------------------------------------------
+
+TINY = dict(n_letters=6, n_words=6, crop_size=(64, 32), target_gsd_m=0.1, max_samples=2000, colour_weight=1.0)
+
+
+def loaded(name: str):
+    """The backbone, or a skip where its weights package is not installed here."""
+    try:
+        return load_backbone(name)
+    except InputError as e:
+        if "pip install" in str(e):
+            pytest.skip(str(e))
+        raise
+
+
+@pytest.fixture(scope="module")
+def tiny_crops(fitted) -> list:
+    crops = fitted[1]
+    return crops + [Crop(np.ascontiguousarray(c.image[::-1]), c.gsd_m) for c in crops]  # 12 crops, still tiny
+
+
+@pytest.mark.parametrize("name", list(BACKBONES))
+def test_every_tap_has_its_declared_shape(name):
+    backbone = loaded(name)
+    x = np.random.default_rng(0).integers(0, 255, (2, 32, 64, 3), dtype=np.uint8)
+    out = backbone.tap(x, tuple(backbone.TAPS))
+    assert list(out) == list(backbone.TAPS)
+    for layer, maps in out.items():
+        assert tuple(maps.shape) == (2, *backbone.map_shape(layer, 32, 64)), layer
+        assert maps.dtype == torch.float32 and torch.isfinite(maps).all()
+    assert set(backbone.DEFAULT_LAYERS) <= set(backbone.TAPS) and len(backbone.weights_sha256) == 64
+
+
+@pytest.fixture(scope="module")
+def fitted_on(tiny_crops):
+    """name → a tiny Omni-Modeler fitted on that backbone's default taps (vgg11: conv2, conv3, to stay fast)."""
+    cache: dict[str, OmniModeler] = {}
+
+    def fit(name: str) -> OmniModeler:
+        if name not in cache:
+            loaded(name)
+            layers = ("conv2", "conv3") if name == "vgg11" else None
+            cache[name] = OmniModeler(backbone=name, layers=layers, **TINY).fit(tiny_crops)
+        return cache[name]
+    return fit
+
+
+@pytest.mark.parametrize("name", list(BACKBONES))
+def test_state_round_trip_rebuilds_the_same_backbone(name, fitted_on, tiny_crops):
+    model = fitted_on(name)
+    state = json.loads(json.dumps(model.get_state()))
+    assert state["params"]["backbone"] == state["backbone"]["name"] == name
+    assert state["params"]["layers"] == list(model.layers or backbone_class(name).DEFAULT_LAYERS)
+    assert set(state["backbone"]["taps"]) == set(state["layers"])
+    restored = OmniModeler.from_state(state)
+    assert restored.network.weights_sha256 == model.network.weights_sha256
+    assert np.allclose(restored.transform(tiny_crops), model.transform(tiny_crops), atol=1e-5)
+
+
+@pytest.mark.parametrize("name", list(BACKBONES))
+def test_a_wrong_weights_hash_is_refused(name, fitted_on):
+    state = json.loads(json.dumps(fitted_on(name).get_state()))
+    state["backbone"]["weights_sha256"] = "0" * 64
+    with pytest.raises(InputError, match=f"fitted on backbone {name}") as e:
+        OmniModeler.from_state(state)
+    assert "\n" not in str(e.value)
+
+
+def test_a_dictionary_from_before_named_backbones_still_loads(fitted):
+    model, crops = fitted
+    state = json.loads(json.dumps(model.get_state()))
+    del state["params"]["backbone"], state["backbone"]["config"], state["backbone"]["taps"]
+    assert np.allclose(OmniModeler.from_state(state).transform(crops), model.transform(crops), atol=1e-5)
+
+
+def test_an_unknown_backbone_is_refused_with_the_choices(fitted):
+    with pytest.raises(InputError, match="unknown backbone 'resnet50': choose one of vgg11, xfeat"):
+        OmniModeler(backbone="resnet50", **TINY).fit(fitted[1])
+    with pytest.raises(InputError, match="unknown backbone"):
+        load_backbone("resnet50")
+    state = json.loads(json.dumps(fitted[0].get_state()))
+    state["params"]["backbone"] = state["backbone"]["name"] = "resnet50"
+    with pytest.raises(InputError, match="unknown backbone 'resnet50'"):
+        OmniModeler.from_state(state)
+
+
+def test_layers_and_crop_size_are_checked_against_the_backbone(fitted):
+    with pytest.raises(InputError, match="xfeat layers \\['conv3'\\]: choose from block1"):
+        OmniModeler(backbone="xfeat", **{**TINY, "layers": ("conv3",)}).fit(fitted[1])
+    with pytest.raises(InputError, match="crop size 60×32: the xfeat backbone takes sides that are multiples of 32"):
+        OmniModeler(backbone="xfeat", **{**TINY, "crop_size": (60, 32)}).fit(fitted[1])
+
+
+def test_a_weights_file_that_does_not_fit_names_the_file(tmp_path):
+    loaded("xfeat")
+    path = tmp_path / "vgg.pth"
+    torchvision_style_file(path)
+    with pytest.raises(InputError, match="xfeat weights file .*vgg.pth does not fit xfeat"):
+        load_backbone("xfeat", path)
+
+
+def test_kr_map_offers_every_backbone():
+    from click.testing import CliRunner
+
+    from keyregion.cli.map import map_command
+    result = CliRunner().invoke(map_command, ["FLIGHT", "-o", "x.json", "--backbone", "resnet50"])
+    assert result.exit_code == 2 and all(name in result.output for name in BACKBONES)

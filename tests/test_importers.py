@@ -19,7 +19,16 @@ from scipy.spatial.transform import Rotation
 from keyregion.camera import Pose, rotation_enu_from_camera
 from keyregion.errors import InputError
 from keyregion.flight import Flight, TelemetryRow
-from keyregion.importers import TelemetryError, camera_attitude, import_photos, read_srt, read_telemetry_csv, resample
+from keyregion.geo import LocalFrame
+from keyregion.importers import (
+    TelemetryError,
+    camera_attitude,
+    import_photos,
+    read_srt,
+    read_telemetry_csv,
+    resample,
+    track_headings,
+)
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -42,25 +51,32 @@ def dms(value: float) -> tuple[float, float, float]:
     return float(d), float(m), round((value - d - m / 60) * 3600, 4)
 
 
+XMP_NAMESPACES = {"drone-dji": "http://www.dji.com/drone-dji/1.0/", "Camera": "http://pix4d.com/camera/1.0/"}
+
+
 def xmp_packet(values: dict[str, float], as_elements: bool = False) -> bytes:
+    """An XMP packet holding `prefix:Key` numbers, as attributes or as elements."""
     if as_elements:
-        body = "".join(f"<drone-dji:{k}>{v:+.2f}</drone-dji:{k}>" for k, v in values.items())
-        desc = f'<rdf:Description rdf:about="DJI Meta Data">{body}</rdf:Description>'
+        body = "".join(f"<{k}>{v:+.2f}</{k}>" for k, v in values.items())
+        desc = f'<rdf:Description rdf:about="Meta Data">{body}</rdf:Description>'
     else:
-        attrs = " ".join(f'drone-dji:{k}="{v:+.2f}"' for k, v in values.items())
-        desc = f'<rdf:Description rdf:about="DJI Meta Data" {attrs}></rdf:Description>'
+        attrs = " ".join(f'{k}="{v:+.2f}"' for k, v in values.items())
+        desc = f'<rdf:Description rdf:about="Meta Data" {attrs}></rdf:Description>'
+    namespaces = " ".join(f'xmlns:{prefix}="{uri}"' for prefix, uri in XMP_NAMESPACES.items())
     return (f'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#" '
-            f'xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/">{desc}</rdf:RDF></x:xmpmeta>').encode()
+            f'{namespaces}>{desc}</rdf:RDF></x:xmpmeta>').encode()
 
 
 def make_photo(path: Path, *, lat: float | None = -33.5, lon: float | None = -70.25, taken="2023:03:22 12:20:16",
                subsec="50", rel_alt=100.0, flight_yaw=-90.0, gimbal=(0.0, 0.0, 0.0), size=(64, 48), model="FC7303",
-               focal_35mm: int | None = 24, focal_mm=4.49, xmp_elements=False) -> Path:
-    """A small JPEG with DJI-like EXIF (GPS with refs, time, lens) and an XMP APP1 segment."""
+               focal_35mm: int | None = 24, focal_mm=4.49, xmp_elements=False, make="DJI",
+               gps_alt: float | None = None, xmp: dict[str, float] | None = None) -> Path:
+    """A small JPEG with drone-like EXIF (GPS with refs and GPSAltitude, time, lens) and an XMP APP1
+    segment: DJI's tags unless `xmp` gives others (`{}`: no XMP at all)."""
     rng = np.random.default_rng(len(path.name))
     image = Image.fromarray(rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
     exif = Image.Exif()
-    exif[ExifTags.Base.Make], exif[ExifTags.Base.Model] = "DJI\x00\x00", model + "\x00\x00"
+    exif[ExifTags.Base.Make], exif[ExifTags.Base.Model] = make + "\x00\x00", model + "\x00\x00"
     sub = exif.get_ifd(ExifTags.IFD.Exif)
     if taken:
         sub[ExifTags.Base.DateTimeOriginal], sub[ExifTags.Base.SubsecTimeOriginal] = taken, subsec
@@ -70,14 +86,20 @@ def make_photo(path: Path, *, lat: float | None = -33.5, lon: float | None = -70
     if lat is not None:
         gps = exif.get_ifd(ExifTags.IFD.GPSInfo)
         gps[1], gps[2], gps[3], gps[4] = "S" if lat < 0 else "N", dms(lat), "W" if lon < 0 else "E", dms(lon)
+        if gps_alt is not None:
+            gps[5], gps[6] = b"\x01" if gps_alt < 0 else b"\x00", abs(gps_alt)
     buf = io.BytesIO()
     image.save(buf, "JPEG", exif=exif, quality=95)
-    xmp = {"RelativeAltitude": rel_alt, "FlightYawDegree": flight_yaw, "FlightPitchDegree": -5.0,
-           "FlightRollDegree": 3.0, "GimbalYawDegree": gimbal[0], "GimbalPitchDegree": gimbal[1],
-           "GimbalRollDegree": gimbal[2]}
-    payload = b"http://ns.adobe.com/xap/1.0/\x00" + xmp_packet(xmp, xmp_elements)
+    if xmp is None:
+        xmp = {f"drone-dji:{k}": v for k, v in {
+            "RelativeAltitude": rel_alt, "FlightYawDegree": flight_yaw, "FlightPitchDegree": -5.0,
+            "FlightRollDegree": 3.0, "GimbalYawDegree": gimbal[0], "GimbalPitchDegree": gimbal[1],
+            "GimbalRollDegree": gimbal[2]}.items()}
     data = buf.getvalue()
-    path.write_bytes(data[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + data[2:])
+    if xmp:
+        payload = b"http://ns.adobe.com/xap/1.0/\x00" + xmp_packet(xmp, xmp_elements)
+        data = data[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + data[2:]
+    path.write_bytes(data)
     return path
 
 
@@ -180,6 +202,96 @@ def test_gimbal_angles_map_onto_the_pose_convention():
 def test_a_folder_without_photos_is_refused(tmp_path, capsys):
     code, _, err = run(["photos", tmp_path, tmp_path / "f", "-q"], capsys)
     assert code == 2 and "no readable JPEG" in err and not (tmp_path / "f").exists()
+
+
+SURVEY = LocalFrame(-33.5, -70.25)
+
+
+def survey_positions() -> list[tuple[float, float]]:
+    """Two survey lines, north along e = 0 then south along e = 30 m, 20 m between photos."""
+    return [(0.0, n) for n in (0.0, 20.0, 40.0, 60.0)] + [(30.0, n) for n in (60.0, 40.0, 20.0, 0.0)]
+
+
+def make_survey(src: Path, **kwargs) -> list[Path]:
+    """Photos along `survey_positions`, two seconds apart, named against capture order."""
+    src.mkdir()
+    out = []
+    for k, (e, n) in enumerate(survey_positions()):
+        lat, lon = SURVEY.to_latlon(e, n)
+        out.append(make_photo(src / f"IMG_{90 - k:04d}.JPG", lat=float(lat), lon=float(lon),
+                              taken=f"2023:03:22 12:20:{10 + 2 * k:02d}", **kwargs))
+    return out
+
+
+def heading_error(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def test_track_headings_follow_the_lines_through_turns_and_hovers():
+    positions = [tuple(map(float, SURVEY.to_latlon(e, n))) for e, n in survey_positions()]
+    hover = [tuple(map(float, SURVEY.to_latlon(30.0, -d))) for d in (0.2, 0.4)]
+    headings = track_headings([*positions[:2], None, *positions[2:], *hover])
+    assert headings[2] is None  # no fix, no heading
+    expected = [0.0, 0.0, None, 0.0, 0.0, 180.0, 180.0, 180.0, 180.0, 180.0, 180.0]
+    for got, want in zip(headings, expected):
+        assert (got is None) == (want is None) and (want is None or heading_error(got, want) < 0.1), headings
+    east = [tuple(map(float, SURVEY.to_latlon(e, 0.0))) for e in (0.0, 10.0, 20.0)]
+    assert [round(h) for h in track_headings(east)] == [90, 90, 90]  # the ends from their one neighbour
+    assert track_headings([positions[0]]) == [None] and track_headings([positions[-1], hover[0]]) == [None, None]
+
+
+def test_parrot_photos_take_the_xmp_height_and_the_heading_from_the_gps_track(tmp_path, capsys):
+    make_survey(tmp_path / "photos", make="Parrot", model="ANAFI", gps_alt=321.0,
+                xmp={"Camera:AboveGroundAltitude": 62.5})
+    code, out, err = run(["photos", tmp_path / "photos", tmp_path / "f", "--json", "-q"], capsys)
+    assert code == 0, err
+    flight = Flight.open(tmp_path / "f")
+    assert [r.alt_m for r in flight.telemetry] == [62.5] * 8
+    assert [round(r.heading_deg) % 360 for r in flight.telemetry] == [0] * 4 + [180] * 4
+    assert all(r.pitch_deg == 0.0 and r.roll_deg == 0.0 for r in flight.telemetry)
+    assert "Camera:AboveGroundAltitude" in flight.notes and "heading from the GPS track" in flight.notes
+    assert "assumed nadir" in flight.notes
+    assert any("heading from the GPS track" in w for w in summary_of(out)["warnings"])
+
+
+def test_photos_without_an_xmp_height_need_the_ground_or_take_off_elevation(tmp_path, capsys):
+    src = tmp_path / "photos"
+    make_survey(src, make="senseFly", model="S.O.D.A.", gps_alt=350.0, xmp={})
+    code, out, err = run(["photos", src, tmp_path / "f", "-q"], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "--ground-alt-m" in err and "--takeoff-alt-m" in err and not (tmp_path / "f").exists()
+    code, out, err = run(["photos", src, tmp_path / "f", "--ground-alt-m", "250", "--json", "-q"], capsys)
+    assert code == 0, err
+    flight = Flight.open(tmp_path / "f")
+    assert [r.alt_m for r in flight.telemetry] == pytest.approx([100.0] * 8)
+    assert "GPSAltitude less the ground elevation 250 m given (--ground-alt-m)" in flight.notes
+    assert "heading from the GPS track" in flight.notes
+    code, _, err = run(["photos", src, tmp_path / "g", "--takeoff-alt-m", "240.5", "-q"], capsys)
+    assert code == 0, err
+    flight = Flight.open(tmp_path / "g")
+    assert flight.telemetry[0].alt_m == pytest.approx(109.5) and "--takeoff-alt-m" in flight.notes
+    for bad, says in ((["--ground-alt-m", "250", "--takeoff-alt-m", "240"], "give one"),
+                      (["--ground-alt-m", "400"], "datum")):
+        code, _, err = run(["photos", src, tmp_path / "h", *bad, "-q"], capsys)
+        assert code == 2 and says in err and not (tmp_path / "h").exists(), err
+
+
+def test_an_xmp_height_wins_over_the_gps_altitude_and_says_so(tmp_path, capsys):
+    src = tmp_path / "photos"
+    src.mkdir()
+    make_photo(src / "DJI_0001.JPG", gps_alt=350.0)
+    code, out, err = run(["photos", src, tmp_path / "f", "--ground-alt-m", "250", "--json", "-q"], capsys)
+    assert code == 0, err
+    assert Flight.open(tmp_path / "f").telemetry[0].alt_m == pytest.approx(100.0)
+    assert any("--ground-alt-m not used" in w for w in summary_of(out)["warnings"])
+    make_photo(src / "DJI_0002.JPG", lat=-33.5002, gps_alt=352.0, taken="2023:03:22 12:20:18", xmp={})
+    code, out, err = run(["photos", src, tmp_path / "g", "--ground-alt-m", "250", "--json", "-q"], capsys)
+    assert code == 0, err
+    flight = Flight.open(tmp_path / "g")
+    assert [r.alt_m for r in flight.telemetry] == pytest.approx([100.0, 102.0])
+    assert "RelativeAltitude, height above take-off in 1 of 2 photos" in flight.notes
+    assert "(--ground-alt-m) in 1 of 2 photos" in flight.notes
+    assert flight.telemetry[1].heading_deg == pytest.approx(180.0, abs=0.1)  # the track: it flew south
 
 
 # -- video ------------------------------------------------------------------------------
@@ -363,7 +475,8 @@ def test_the_public_names_stay_importable_from_the_package():
     for name in ("import_photos", "import_video", "import_params", "read_srt", "read_telemetry_csv", "resample",
                  "read_photo", "read_params", "xmp_values", "photo_camera", "photo_attitude", "lens_camera",
                  "scaled_camera", "camera_attitude", "FrameWriter", "ImportSummary", "Telemetry", "TelemetryError",
-                 "Photo", "DEFAULT_HFOV_DEG", "SENSOR_WIDTH_MM", "CSV_COLUMNS", "CSV_OPTIONAL"):
+                 "Photo", "DEFAULT_HFOV_DEG", "SENSOR_WIDTH_MM", "CSV_COLUMNS", "CSV_OPTIONAL", "HEIGHT_TAGS",
+                 "track_headings"):
         assert name in importers.__all__ and hasattr(importers, name), name
     assert issubclass(importers.TelemetryError, InputError)
 

@@ -7,6 +7,7 @@ import math
 from dataclasses import replace
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,7 +18,7 @@ from keyregion.encoders import OmniModeler
 from keyregion.errors import InputError
 from keyregion.flight import Flight, TelemetryRow, read_truth
 from keyregion.geo import LocalFrame, ReferenceMap
-from keyregion.localization import (INIT_SIGMA_M, FallbackLocalizer, Fix, IdentityIndex, KeypointLocalizer,
+from keyregion.localization import (INIT_SIGMA_M, ChainConfig, FallbackLocalizer, Fix, IdentityIndex, KeypointLocalizer,
                                     KeyRegionLocalizer, LocateConfig, Match, Prior, build_localizer, choose_pose,
                                     locate_flight, predicted_ground, rectified_offsets, solve_ground_pose,
                                     stage_seconds)
@@ -565,3 +566,63 @@ def test_build_localizer_makes_the_localizer_the_mode_names(encoder_state, pipel
     assert fallback.fallback.frame == dictionary.local_frame()  # keypoint fixes in the dictionary's frame
     keypoints = build_localizer("sift", CAMERA, ref_map=ref_map)
     assert isinstance(keypoints, KeypointLocalizer) and keypoints.frame == ref_map.frame and not keypoints.needs_prior
+
+
+# -- several frames behind one pose ------------------------------------------------------------------
+
+CHAIN_VIEWS = {k: (30.0 * k,) for k in range(6)}  # six cars that look like no other (k = 1 below)
+CHAIN_CARS = {k: (-12.0 + 5.0 * k, 4.0 if k % 2 else -4.0) for k in range(6)}
+SHIFT_PX = 40  # the second frame: the camera 40 px of ground further east
+FIRST = Pose(0.0, 0.0, 60.0, 0.0)
+SECOND = Pose(SHIFT_PX * 60.0 / CAMERA.fx, 0.0, 60.0, 0.0)
+
+
+def ground_texture(seed: int, width: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (CAMERA.height, width)).astype(np.float32)
+    grey = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return np.dstack([grey] * 3)
+
+
+def chain_localizer(encoder_state, frames: int) -> KeyRegionLocalizer:
+    config = LocateConfig(k=1, prob_threshold=1.0, chain=ChainConfig(frames=frames))
+    return KeyRegionLocalizer(make_dictionary(encoder_state, CHAIN_VIEWS, CHAIN_CARS), CAMERA, config)
+
+
+def locate_seeing(loc: KeyRegionLocalizer, image: np.ndarray, pose: Pose, identities: list[int],
+                  times: dict | None = None) -> Fix:
+    """One frame in which the camera at `pose` detects these identities' cars, each described
+    as its identity's one view."""
+    uv = seen(pose, *[CHAIN_CARS[k] for k in identities])
+    dets = [Detection((u - 12.0, v - 6.0, u + 12.0, v + 6.0), 0.9) for u, v in uv]
+    loc.encoder = SimpleNamespace(prepare=lambda image, bbox, gsd: bbox,
+                                  transform=lambda crops: queries(*[30.0 * k for k in identities]))
+    return loc.locate(image, dets, logged(pose), times=times)
+
+
+def test_a_chain_of_frames_gives_a_pose_neither_frame_gives_alone(encoder_state):
+    ground = ground_texture(0, CAMERA.width + SHIFT_PX)
+    first, second = ground[:, :CAMERA.width], ground[:, SHIFT_PX:SHIFT_PX + CAMERA.width]
+    alone = chain_localizer(encoder_state, 1)
+    assert not locate_seeing(alone, first, FIRST, [0, 1]).ok  # two cars each: too few
+    assert not locate_seeing(alone, second, SECOND, [2, 3]).ok
+    chained = chain_localizer(encoder_state, 2)
+    assert not locate_seeing(chained, first, FIRST, [0, 1]).ok
+    times: dict[str, float] = {}
+    fix = locate_seeing(chained, second, SECOND, [2, 3], times)
+    assert fix.ok and fix.model == "similarity+chain" and fix.inliers == 4 and not fix.trusted
+    assert math.hypot(fix.e - SECOND.e, fix.n - SECOND.n) < 0.2
+    assert "chain" in times
+
+
+def test_a_frame_that_does_not_overlap_the_last_one_starts_a_new_chain(encoder_state):
+    chained = chain_localizer(encoder_state, 3)
+    locate_seeing(chained, ground_texture(0, CAMERA.width), FIRST, [0, 1])
+    fix = locate_seeing(chained, ground_texture(1, CAMERA.width), SECOND, [2, 3])
+    assert not fix.ok and fix.reason == "2 cars in view"
+
+
+def test_a_chain_needs_two_frames_or_more():
+    with pytest.raises(InputError, match="chain-frames"):
+        ChainConfig(frames=0)

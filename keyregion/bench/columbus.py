@@ -17,6 +17,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..calibration import GPS_NOISE_M, MAX_SCALE_CHANGE, CalibrationConfig
 from ..fileio import write_json
 from ..flight import Flight, frame_name
 from .ilkeston import sub_flight, write_truth
@@ -90,9 +91,10 @@ def columbus_localization(data: Path, work: Path) -> list:
                    "--self-calibrate" if calibrate else "--no-self-calibrate", "-o", str(dictionary), "--overwrite")
             if calibrate:
                 c = m.get("self_calibration", {})
+                used = "used" if c.get("used") else f"not used ({c.get('reason') or 'no pair matched'})"
                 calib_notes.append(f"seq {split.sequence}: {c.get('pairs', 0)} pairs, {c.get('matches', 0)} matches, "
                                    f"model `{c.get('model', 'none')}`, ground {c.get('ground_offset_m', 0.0):+.1f} m, "
-                                   f"focal scale {c.get('focal_scale', 1.0):.3f}")
+                                   f"focal scale {c.get('focal_scale', 1.0):.3f}, {used}")
             for k in KS:
                 t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--detections", str(dets),
                        "--k", str(k), "--truth", str(truth), "-o", str(work / f"{variant}_k{k}.csv"),
@@ -107,8 +109,11 @@ def columbus_localization(data: Path, work: Path) -> list:
              "height and heading kept; truth = their params GPS."),
              "Self-calibration (on by default): " + "; ".join(calib_notes) + ". A self-calibrated dictionary's "
              "ground scale follows the fitted ground height and focal length, while kr-locate checks each fit's "
-             "height against the logged one (±25 %): where those disagree by more, every fit is refused and the "
-             "`as logged` dictionary (`--no-self-calibrate`) is the one to use.",
+             "height against the logged one (±25 %): so the fit's ground has a prior toward the logged height "
+             f"({CalibrationConfig().ground_sigma:.0%} of it, 1 sigma), and a fit whose ground is over "
+             f"{MAX_SCALE_CHANGE:.0%} off the log, whose held-out figure is no better than the log's, or for logged "
+             f"poses that already agree to under {GPS_NOISE_M:g} m (the GPS's own noise) is not used: the "
+             "`self-calibrated` rows are then the logged poses.",
              ("Limits: the params GPS looks interpolated (near-constant steps, whole-number height and rotation), so "
              "it is a weak truth; the intrinsics are guessed (`kr-import params` default field of view); height "
              "units are not stated (taken as metres above ground); pitch/roll are unknown (assumed nadir); the "

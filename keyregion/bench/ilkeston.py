@@ -7,82 +7,34 @@
 2. `kr-map --georef telemetry` on all of them reports the self-calibration figures: the
    same ground point projected from two photos, before (nadir from GPS, rel_alt and
    flight_yaw) and after, in-sample and on held-out matches.
-3. A dictionary is mapped from some lines and the photos of another line, flown the other
-   way, are localized GPS-denied (lat/lon blanked, height and heading kept) and scored
-   against their EXIF GPS.
+3. Every line of at least two photos is localized from a dictionary of all the other lines
+   (`flights.py`: lat/lon blanked, height and heading kept, scored against the EXIF GPS).
+   Line 2 is a single photo, taken on the turn from line 1 to line 3: it is mapped with the
+   others but never localized (nothing to level it from, no track to filter).
 """
 
 from __future__ import annotations
 
-import shutil
-from dataclasses import replace
 from pathlib import Path
 
-from ..calibration import flight_lines
-from ..flight import (
-    TELEMETRY_COLUMNS,
-    TRUTH_COLUMNS,
-    Flight,
-    TruthRow,
-    write_metadata,
-    write_rows,
-)
+from .flights import CrossLine, cross_line, import_flight
+from .flights import sub_flight, write_truth  # noqa: F401  (columbus.py takes them from here)
 from .runner import kr
 
-# (lines mapped, line localized), lines numbered 1-4 as in the data's README (line 2 is one photo)
-SPLITS = (((1, 3), 4), ((3, 4), 1))
-
-
-def split_tag(mapped: tuple[int, ...], target: int) -> str:
-    """The file-name stem of one split's outputs (`<tag>_track.png`, …)."""
-    return f"map{''.join(map(str, mapped))}_loc{target}"
-
-
-def sub_flight(flight: Flight, frames: list[int], out: Path, gps: bool = True) -> Path:
-    """A flight folder of some of `flight`'s frames (numbers kept); without `gps` its lat/lon are blanked."""
-    shutil.rmtree(out, ignore_errors=True)
-    (out / "frames").mkdir(parents=True)
-    rows = [r for r in flight.telemetry if r.frame in frames]
-    for r in rows:
-        shutil.copy(flight.frame_path(r.frame), out / "frames")
-    write_rows(out / "telemetry.csv", rows if gps else [replace(r, lat=None, lon=None) for r in rows],
-               TELEMETRY_COLUMNS)
-    write_metadata(out, flight.camera, flight.fps, flight.source, f"frames {frames} of {flight.root}")
-    return out
-
-
-def write_truth(flight: Flight, frames: list[int], path: Path) -> Path:
-    """The logged GPS of `frames` as a truth file (the consumer GNSS is the only truth there is)."""
-    rows = [TruthRow(r.frame, r.time_s, r.lat, r.lon, r.alt_m, r.heading_deg) for r in flight.telemetry
-            if r.frame in frames]
-    write_rows(path, rows, TRUTH_COLUMNS)
-    return path
-
-
-def line_frames(flight: Flight) -> dict[int, list[int]]:
-    """Frames per flight line, lines numbered from 1 in flight order."""
-    lines = flight_lines([r.heading_deg for r in flight.telemetry])
-    out: dict[int, list[int]] = {}
-    for row, line in zip(flight.telemetry, lines):
-        out.setdefault(int(line) + 1, []).append(row.frame)
-    return out
+MAX_WIDTH = 1600  # 4000 px at ~110 m (fx 2667 px): 0.10 m/px
 
 
 def _fmt(c: dict) -> str:
     return f"{c['median_m']:.2f} / {c['p90_m']:.2f} ({c['matches']})"
 
 
-def ilkeston_section(data: Path, work: Path) -> list[str]:
-    """The ilkeston figures as Markdown lines: consistency before/after self-calibration, then localization."""
-    work.mkdir(parents=True, exist_ok=True)
-    flight_dir = work / "flight"
-    kr("kr-import", "photos", str(data), str(flight_dir), "--max-width", "1600", "--overwrite")
-    flight = Flight.open(flight_dir)
+def calibration_lines(flight_dir: Path, work: Path) -> list[str]:
+    """The consistency of one ground point seen from two photos, before and after self-calibration, as Markdown."""
     full = kr("kr-map", str(flight_dir), "--georef", "telemetry", "-o", str(work / "all.json"), "--overwrite")
     cal = full["self_calibration"]
     held = cal["held_out"][cal["model"]]
     lines = ["### ilkeston: self-calibration of the unlogged camera attitude", "",
-             f"Commands: `kr-import photos ilkeston FLIGHT --max-width 1600`, "
+             f"Commands: `kr-import photos ilkeston FLIGHT --max-width {MAX_WIDTH}`, "
              "`kr-map FLIGHT --georef telemetry -o all.json -q --json` (self-calibration is on by default). "
              f"{cal['pairs']} overlapping pairs matched ({cal['opposite_pairs']} between lines flown opposite ways), "
              f"{cal['matches']} inlier matches; model `{cal['model']}` (chosen by the held-out figure); "
@@ -95,27 +47,22 @@ def ilkeston_section(data: Path, work: Path) -> list[str]:
     for key, name in (("opposite", "opposite lines"), ("within", "same direction")):
         lines.append(f"| {name} | {_fmt(cal['before'][key])} | {_fmt(cal['after'][key])} | {_fmt(held[key])} |")
     other = [m for m in cal["held_out"] if m != cal["model"]]
-    lines += ["", *(f"Held out with the `{m}` model: opposite lines {_fmt(cal['held_out'][m]['opposite'])}." for m in other),
-              "", "### ilkeston: key-region localization of a line flown the other way", "",
-              "Dictionary: `kr-map MAPLINES --georef telemetry -o dict.json -q --json`; localization: "
-              "`kr-locate LOCLINE --dictionary dict.json --k 1 --level-from-overlaps --truth truth.csv -q --json` with "
-              "LOCLINE's lat/lon blanked (height and heading kept), its pitch/roll measured GPS-free from the "
-              "ground-plane homographies between its own consecutive photos (`--level-from-overlaps`), and "
-              "truth = its EXIF GPS. `--k 1`: with ~2 sightings per identity, 3 of 5 neighbours never agree.", "",
-              "| mapped lines | localized line | identities | frames | lock rate | median error m | mean error m |",
-              "|---|---|---|---|---|---|---|"]
-    by_line = line_frames(flight)
-    for mapped, target in SPLITS:
-        tag = split_tag(mapped, target)
-        map_dir = sub_flight(flight, [f for line in mapped for f in by_line[line]], work / f"{tag}_map")
-        loc_dir = sub_flight(flight, by_line[target], work / f"{tag}_loc", gps=False)
-        truth = write_truth(flight, by_line[target], work / f"{tag}_truth.csv")
-        dictionary = work / f"{tag}.json"
-        mapped_summary = kr("kr-map", str(map_dir), "--georef", "telemetry", "-o", str(dictionary), "--overwrite")
-        t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--k", "1", "--level-from-overlaps",
-               "--truth", str(truth), "-o", str(work / f"{tag}_track.csv"), "--overwrite")
-        lines.append(f"| {' + '.join(map(str, mapped))} | {target} | {mapped_summary['identities']} | {t['frames']} | "
-                     f"{t['lock_rate']:.0%} | {t.get('median_error_m', float('nan')):.1f} | "
-                     f"{t.get('mean_error_m', float('nan')):.1f} |")
-    return [*lines, ""]
+    return [*lines, "", *(f"Held out with the `{m}` model: opposite lines {_fmt(cal['held_out'][m]['opposite'])}."
+                          for m in other), ""]
 
+
+def ilkeston_parts(data: Path, work: Path) -> tuple[list[str], CrossLine]:
+    """The self-calibration lines and the cross-line localization of every line from the others."""
+    work.mkdir(parents=True, exist_ok=True)
+    flight = import_flight(data, work / "flight", MAX_WIDTH)
+    lines = calibration_lines(flight.root, work)
+    return lines, cross_line("ilkeston", "every line localized from the others", flight, work,
+                             [f"Photos imported at `--max-width {MAX_WIDTH}`. Line 2 is a single photo (taken on "
+                              "the turn from line 1 to line 3): it is mapped with the others but never localized "
+                              "(no photo of its own line to level it from, no track to filter)."])
+
+
+def ilkeston_section(data: Path, work: Path) -> list:
+    """The ilkeston check of `kr-eval real`: consistency before/after self-calibration, then localization."""
+    lines, cross = ilkeston_parts(data, work)
+    return [*lines, cross.table]

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..datasets import default_data_root
+from .brighton import brighton_section
 from .columbus import columbus_localization
 from .ilkeston import ilkeston_section
 from .runner import Steps
@@ -74,6 +75,7 @@ CHECKS = [
     Check("cats-vehicles", "cats-vehicles", cats_vehicles),
     Check("uas-columbus", "uas-columbus", uas_columbus),
     Check("ilkeston", "ilkeston", ilkeston_section),
+    Check("brighton-beach", "brighton-beach", brighton_section),
     Check("uav-satellite-pairs", "uav-satellite-pairs", satellite_pairs_section),
 ]
 

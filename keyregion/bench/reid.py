@@ -9,8 +9,18 @@
   views of each fully visible car; the queries are the cars also seen in `fp2_200ft` and
   `fp2_300ft` (another path, heading and height), each in its most central view. The
   Omni-Modeler is fitted on the mapping flight's crops, unannotated.
+- cross-line (`ilkeston`, `brighton-beach`, real photo surveys): the truth comes from the
+  self-calibrated telemetry georeference, never from appearance. The built-in detector's whole
+  cars are projected to the ground; per flight line, detections of different photos within
+  `CROSS_LINE_M` of a car's running centre are that car. For each line, the gallery is every car
+  of the other lines, and the queries are the line's sightings whose ground position lies within
+  `CROSS_LINE_M` of exactly one gallery car (and no other within `CROSS_LINE_MARGIN_M`): the same
+  car photographed from another flight line (another heading, often the other way round, another
+  part of the frame). The Omni-Modeler is fitted on all the flight's crops, unannotated.
 
-    python -m keyregion.bench.reid --columbus DIR --paper DIR
+`backbone_table` runs the three per backbone (`--backbones vgg11,xfeat,aliked,disk`):
+
+    python -m keyregion.bench.reid --columbus DIR --paper DIR [--crossline DATA ...] [--backbones ...]
 """
 
 from __future__ import annotations
@@ -27,11 +37,14 @@ import cv2
 import numpy as np
 import torch
 
+from ..encoders.backbones import BACKBONES
 from ..encoders.colour import hsv_histogram
 from ..encoders.omni import OmniModeler
 from ..encoders.vgg import random_vgg11
 
 COLUMBUS_HFOV_DEG = 70.0  # not stated by the data set; 70° puts its ~80 px boxes at ~5 m cars
+CROSS_LINE_M = 1.5         # one car's ground position from two photos (self-calibrated: ~0.4 m median)
+CROSS_LINE_MARGIN_M = 2.0  # ... and no other car this close, or the pair is ambiguous (cars park ~2.5 m apart)
 
 
 @dataclass(frozen=True)
@@ -146,6 +159,15 @@ def reid_top1(gallery: tuple[np.ndarray, Sequence[int]], queries: tuple[np.ndarr
     return float(np.mean(gid[np.argmax(q @ g.T, axis=1)] == qid))
 
 
+def reid_hits(gallery: tuple[np.ndarray, Sequence[int]], queries: tuple[np.ndarray, Sequence[int]]) -> np.ndarray:
+    """Per query, whether its most similar gallery descriptor (1-NN, cosine) has its identity."""
+    g, gid = np.asarray(gallery[0], np.float64), np.asarray(gallery[1])
+    q, qid = np.asarray(queries[0], np.float64), np.asarray(queries[1])
+    if len(q) == 0:
+        return np.zeros(0, bool)
+    return gid[np.argmax(q @ g.T, axis=1)] == qid
+
+
 # -- data -------------------------------------------------------------------------------------
 
 def columbus_sequences(root: str | Path, hfov_deg: float = COLUMBUS_HFOV_DEG) -> dict[str, dict[str, list[View]]]:
@@ -216,6 +238,130 @@ def paper_sets(root: str | Path, per_car: int = 2, query_flights: Sequence[str] 
     return sets
 
 
+@dataclass(frozen=True)
+class Sighting:
+    """A whole car detected in one photo, with the flight line and its ground position."""
+
+    view: View
+    frame: int
+    line: int
+    center_en: np.ndarray
+
+
+class NoGroundTruth(RuntimeError):
+    """A flight whose telemetry georeference cannot give cross-line truth (self-calibration not used)."""
+
+
+def flight_sightings(flight_dir: str | Path, cache: str | Path | None = None) -> list[Sighting]:
+    """Every whole car the built-in detector finds in an imported photo flight, on the ground by the
+    self-calibrated telemetry georeference (what `kr-map --georef telemetry` does before associating).
+    Raises `NoGroundTruth` where self-calibration is not used: nadir poses from the log put one car metres
+    apart in two lines. With `cache`, a JSON file of the result (no pixels) is kept there and read back."""
+    from ..flight import Flight
+    from .flights import flight_photo_lines
+
+    flight = Flight.open(flight_dir)
+    if cache is not None and Path(cache).is_file():
+        kept = json.loads(Path(cache).read_text())
+    else:
+        from ..calibration import CalibrationConfig
+        from ..detection import detection_source
+        from ..flight import frame_name
+        from ..georeference import flight_georeferencer
+        from ..mapping import MappingConfig, ground_detections
+
+        georef = flight_georeferencer("telemetry", flight, calibrate=CalibrationConfig())
+        calibration = georef.calibration
+        if calibration is None or not calibration.used:
+            kept = {"refused": "self-calibration not used: " + (calibration.reason if calibration else
+                                                                 "no overlapping photos matched")}
+        else:
+            source = detection_source([frame_name(f) for f in flight.frames])
+            _, found, _ = ground_detections(flight, georef, source, MappingConfig(), progress=False)
+            line_of = {f: line for line, frames in flight_photo_lines(flight).items() for f in frames}
+            kept = {"sightings": [{"frame": d.frame, "line": line_of[d.frame], "bbox": [float(v) for v in d.bbox_xyxy],
+                                   "gsd_m": float(d.gsd_m), "center_en": [float(v) for v in d.center_en]}
+                                  for d in found]}
+        if cache is not None:
+            Path(cache).write_text(json.dumps(kept))
+    if "refused" in kept:
+        raise NoGroundTruth(kept["refused"])
+    rows = kept["sightings"]
+    frames = {f: flight.read_frame(f) for f in sorted({r["frame"] for r in rows})}
+    return [Sighting(View(frames[r["frame"]], tuple(r["bbox"]), r["gsd_m"], -1), r["frame"], r["line"],
+                     np.asarray(r["center_en"], float)) for r in rows]
+
+
+def ground_cars(sightings: Sequence[Sighting], radius_m: float = CROSS_LINE_M) -> list[int]:
+    """A car id per sighting: in photo order, each joins the nearest car whose running centre is within
+    `radius_m` and that has no sighting of its photo yet (the truth of the cross-line protocol, from the
+    georeference alone)."""
+    centres: list[np.ndarray] = []
+    counts: list[int] = []
+    photos: list[set[int]] = []
+    out = [-1] * len(sightings)
+    for i, s in enumerate(sightings):
+        best, best_d = -1, radius_m
+        for car, c in enumerate(centres):
+            d = float(np.linalg.norm(c - s.center_en))
+            if d <= best_d and s.frame not in photos[car]:
+                best, best_d = car, d
+        if best < 0:
+            centres.append(np.asarray(s.center_en, float))
+            counts.append(0)
+            photos.append(set())
+            best = len(centres) - 1
+        counts[best] += 1
+        centres[best] = centres[best] + (s.center_en - centres[best]) / counts[best]
+        photos[best].add(s.frame)
+        out[i] = best
+    return out
+
+
+@dataclass(frozen=True)
+class CrossLineSplit:
+    """One line's queries against the other lines' cars: indices into the sightings, and ids."""
+
+    line: int
+    gallery: list[int]
+    gallery_ids: list[int]
+    queries: list[int]
+    query_ids: list[int]
+
+
+def crossline_splits(sightings: Sequence[Sighting], radius_m: float = CROSS_LINE_M,
+                     margin_m: float = CROSS_LINE_MARGIN_M) -> list[CrossLineSplit]:
+    """Per line: the gallery (every sighting of the other lines, by ground car) and the line's sightings
+    within `radius_m` of exactly one gallery car's centre and farther than `margin_m` from any other."""
+    splits = []
+    for line in sorted({s.line for s in sightings}):
+        others = [i for i, s in enumerate(sightings) if s.line != line]
+        cars = ground_cars([sightings[i] for i in others], radius_m)
+        ids = sorted(set(cars))
+        if not ids:
+            continue
+        centres = np.stack([np.mean([sightings[i].center_en for i, c in zip(others, cars) if c == car], axis=0)
+                            for car in ids])
+        queries, query_ids = [], []
+        for i, s in enumerate(sightings):
+            if s.line != line:
+                continue
+            d = np.linalg.norm(centres - s.center_en, axis=1)
+            order = np.argsort(d)
+            if d[order[0]] <= radius_m and (len(d) == 1 or d[order[1]] > margin_m):
+                queries.append(i)
+                query_ids.append(ids[order[0]])
+        if queries:
+            splits.append(CrossLineSplit(line, others, cars, queries, query_ids))
+    return splits
+
+
+def crossline_hits(descriptors: np.ndarray, splits: Sequence[CrossLineSplit]) -> np.ndarray:
+    """Per query of every split, in order: whether 1-NN over the gallery's sightings is its car."""
+    return np.concatenate([reid_hits((descriptors[s.gallery], s.gallery_ids), (descriptors[s.queries], s.query_ids))
+                           for s in splits]) if splits else np.zeros(0, bool)
+
+
 # -- tables -----------------------------------------------------------------------------------
 
 def default_encoders() -> list[Callable[[], object]]:
@@ -269,6 +415,137 @@ def paper_table(root: str | Path, encoders=None, per_car: int = 2, max_cars: int
     return rows
 
 
+def backbone_rows(names: Sequence[str]) -> list[tuple[str, Callable[[], object]]]:
+    """(label, encoder factory) per backbone (the Omni-Modeler with its defaults otherwise), then the colour baseline."""
+    return [*((n, lambda n=n: OmniEncoder(f"Omni-Modeler, {n}", backbone=n)) for n in names),
+            ("none (HSV colour histogram)", ColourEncoder)]
+
+
+def _ms_per_crop(encoder, views: Sequence[View]) -> str:
+    """Descriptor time per crop, canonical crops given (the crop cutting, the same for all, not counted)."""
+    if isinstance(encoder, OmniEncoder):
+        crops = encoder._crops(views)
+        start = time.perf_counter()
+        encoder.model.transform(crops)
+    else:
+        start = time.perf_counter()
+        encoder.encode(views)
+    return f"{1000 * (time.perf_counter() - start) / len(views):.1f}"
+
+
+@dataclass
+class BackboneTable:
+    """Per protocol column and backbone, whether each query came out right (`rows` summarises them)."""
+
+    hits: dict[str, dict[str, np.ndarray]]
+    extra: dict[str, dict[str, str]]
+
+    def add(self, column: str, label: str, hits: np.ndarray) -> None:
+        before = self.hits.setdefault(column, {}).get(label, np.zeros(0, bool))
+        self.hits[column][label] = np.concatenate([before, hits])
+
+    @property
+    def rows(self) -> list[dict]:
+        labels = list(dict.fromkeys(label for by in self.hits.values() for label in by))
+        labels += [label for label in self.extra if label not in labels]
+        out = []
+        for label in labels:
+            row: dict = {"backbone": label}
+            for column, by in self.hits.items():
+                n = len(next(iter(by.values())))
+                row[f"{column} ({n} q)"] = float(by[label].mean()) if label in by and n else ""
+            out.append({**row, **self.extra.get(label, {})})
+        return out
+
+    def paired(self, reference: str) -> list[str]:
+        """Per column: the queries only each backbone gets right / only `reference` gets right (a difference
+        of a few such queries is noise)."""
+        lines = []
+        for column, by in self.hits.items():
+            if reference not in by or "words only" in column:
+                continue
+            ref = by[reference]
+            pairs = [f"{label} {int((h & ~ref).sum())} / {int((ref & ~h).sum())}" for label, h in by.items()
+                     if label != reference]
+            lines.append(f"{column}: right only with the backbone / only with {reference}: " + ", ".join(pairs) + ".")
+        return lines
+
+
+def _words_only(encoder, descriptors: np.ndarray) -> np.ndarray | None:
+    """The Omni-Modeler's sentences without their colour block (the layers' word histograms alone)."""
+    if not isinstance(encoder, OmniEncoder) or encoder.model.colour_weight <= 0:
+        return None
+    words = descriptors[:, : len(encoder.model.tapped) * encoder.model.n_words].astype(np.float64)
+    return words / np.maximum(np.linalg.norm(words, axis=1, keepdims=True), 1e-12)
+
+
+def backbone_table(names: Sequence[str], columbus: str | Path | None = None, paper: str | Path | None = None,
+                   crosslines: dict[str, list[Sighting]] | None = None, per_car: int = 2,
+                   max_cars: int | None = None, seed: int = 0, timing_crops: int = 128) -> BackboneTable:
+    """Top-1 re-identification per backbone on each protocol (the module's docstring), one row each.
+
+    uas-columbus pools its two sequences; the simulator gives 1-NN over the gallery views; cross-line
+    pools every line's queries. The simulator and cross-line also score the word histograms alone
+    ("words only": the colour block, the same for every backbone, left out). `ms/crop`: the
+    Omni-Modeler's transform of `timing_crops` canonical crops (simulator gallery, else uas-columbus),
+    backbone + letters + words + colour.
+    """
+    makers = backbone_rows(names)
+    table = BackboneTable({}, {})
+    timing: list[View] = []
+    fitted: dict[str, object] = {}  # per label, the encoder the timing runs on
+
+    def score(column: str, label: str, encoder, gallery: tuple[np.ndarray, list[int]], queries: list[View],
+              words: bool = False) -> None:
+        x = encoder.encode(queries)
+        table.add(column, label, reid_hits(gallery, (x, _ids(queries))))
+        if words and (w := _words_only(encoder, x)) is not None:
+            table.add(f"{column} words only", label, reid_hits((_words_only(encoder, gallery[0]), gallery[1]),
+                                                               (w, _ids(queries))))
+
+    if columbus:
+        for seq, sets in columbus_sequences(columbus).items():
+            rng = np.random.default_rng(seed)
+            turned = {"as is": sets["queries"], "180°": [rotate_view(v, 180.0) for v in sets["queries"]],
+                      "random angle": [rotate_view(v, float(rng.uniform(0, 360))) for v in sets["queries"]]}
+            timing = sets["fit"][:timing_crops]
+            for label, make in makers:
+                encoder = fitted[label] = make().fit(sets["fit"])
+                gallery = (encoder.encode(sets["gallery"]), _ids(sets["gallery"]))
+                for how, queries in turned.items():
+                    score(f"uas-columbus {how}", label, encoder, gallery, queries)
+    if paper:
+        sets = paper_sets(paper, per_car=per_car, max_cars=max_cars)
+        flights = [k for k in sets if k not in ("gallery", "fit")]
+        timing = sets["gallery"][:timing_crops]
+        for label, make in makers:
+            encoder = fitted[label] = make().fit(sets["fit"])
+            gallery = (encoder.encode(sets["gallery"]), _ids(sets["gallery"]))
+            for name in flights:
+                score(f"sim {name}", label, encoder, gallery, sets[name], words=True)
+    for data, sightings in (crosslines or {}).items():
+        splits = crossline_splits(sightings)
+        views = [s.view for s in sightings]
+        for label, make in makers:
+            encoder = make().fit(views)
+            x = encoder.encode(views)
+            table.add(f"{data} cross-line", label, crossline_hits(x, splits))
+            if (w := _words_only(encoder, x)) is not None:
+                table.add(f"{data} cross-line words only", label, crossline_hits(w, splits))
+    for label, encoder in fitted.items():
+        encoder.encode(timing[:4])  # warm up
+        table.extra.setdefault(label, {})["ms/crop"] = _ms_per_crop(encoder, timing)
+    return table
+
+
+def crossline_summary(name: str, sightings: Sequence[Sighting]) -> str:
+    """The cross-line truth of one flight, in a sentence."""
+    splits = crossline_splits(sightings)
+    per_line = ", ".join(f"line {s.line}: {len(s.queries)} queries of {len(set(s.query_ids))} cars against "
+                         f"{len(set(s.gallery_ids))} cars" for s in splits)
+    return f"`{name}`: {len(sightings)} whole-car detections in {len({s.frame for s in sightings})} photos; {per_line}."
+
+
 def _cell(value) -> str:
     return f"{100 * value:.1f} %" if isinstance(value, float) else str(value)  # floats are accuracies
 
@@ -283,15 +560,54 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+CROSSLINE_WIDTHS = {"ilkeston": 1600}  # px: ilkeston's benchmark import (keyregion/bench/ilkeston.py); others from the EXIF
+
+
+def crossline_flight(data: str | Path, work: str | Path) -> list[Sighting]:
+    """`kr-import photos DATA` at ~0.1 m/px into `work`, then `flight_sightings` (cached there)."""
+    from .flights import exif_max_width, import_flight
+
+    data, work = Path(data), Path(work)
+    width = CROSSLINE_WIDTHS.get(data.name) or exif_max_width(data)[0]
+    folder = work / f"{data.name}_{width}px"
+    if not (folder / "telemetry.csv").is_file():
+        import_flight(data, folder, width)
+    return flight_sightings(folder, work / f"{data.name}_{width}px_sightings.json")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--columbus", type=Path, help="the uas-columbus folder (tracks/, images/, params/)")
     p.add_argument("--paper", type=Path, help="a `kr-sim paper` output folder")
+    p.add_argument("--crossline", type=Path, action="append", default=[],
+                   help="a photo survey with EXIF/XMP telemetry (ilkeston, brighton-beach); repeatable")
+    p.add_argument("--backbones", default=None,
+                   help=f"comma-separated: one table of top-1 per backbone ({', '.join(BACKBONES)}) instead of "
+                        "the encoder variants")
+    p.add_argument("--work", type=Path, default=None, help="where imported flights and detections are kept")
     p.add_argument("--per-car", type=int, default=2, help="gallery views per car from the mapping flight")
     p.add_argument("--max-cars", type=int, default=None, help="a seeded random subset of N mapped cars (quick runs)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.backbones:
+        import tempfile
+        with tempfile.TemporaryDirectory(prefix="kr-reid-") as tmp:
+            work = args.work or Path(tmp)
+            work.mkdir(parents=True, exist_ok=True)
+            crosslines = {}
+            for data in args.crossline:
+                try:
+                    crosslines[data.name] = crossline_flight(data, work)
+                    print(crossline_summary(data.name, crosslines[data.name]), flush=True)
+                except NoGroundTruth as e:
+                    print(f"`{data.name}`: no cross-line truth ({e})", flush=True)
+            names = args.backbones.split(",")
+            table = backbone_table(names, args.columbus, args.paper, crosslines, per_car=args.per_car,
+                                   max_cars=args.max_cars)
+        print(format_table(table.rows), flush=True)
+        print("\n".join(table.paired(names[0])), flush=True)
+        return
     if args.columbus:
         print(format_table(columbus_table(args.columbus)), flush=True)
     if args.paper:

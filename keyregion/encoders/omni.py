@@ -1,7 +1,9 @@
-"""The Omni-Modeler: a label-free car encoder on a generic VGG-11 (after Karnes & Yilmaz 2023).
+"""The Omni-Modeler: a label-free car encoder on a generic backbone (after Karnes & Yilmaz 2023).
 
-Per tapped layer, each position's channel vector is a sample. FastICA on samples from the
-flight's own crops gives an unmixing matrix (the *letters*); k-means over the letter
+The backbone is a feature extractor from `backbones.py` (`backbone="vgg11"`, the seeded random
+VGG-11 by default, or `xfeat`, `aliked`, `disk`: networks trained on real photos). Per tapped
+layer, each position's channel vector is a sample. FastICA on samples from the flight's own
+crops gives an unmixing matrix (the *letters*); k-means over the letter
 vectors gives a codebook (the *words*); a crop's *sentence* is each layer's word
 histogram, concatenated. Nothing is trained with labels, and the whole fitted state is
 plain numbers, so a dictionary carries its encoder to another machine.
@@ -31,7 +33,7 @@ from ..errors import InputError
 from ..formats import ENCODER_FORMAT, ENCODER_VERSION
 from .colour import centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
-from .vgg import TAPS, VGG11, load_vgg11, random_vgg11
+from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
 
 ASSIGNMENTS = ("soft", "hard")
 HALF_TURNS = ("both", "brighter-left", "none")
@@ -75,11 +77,12 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     histogram against the unit-norm word histograms of the layers.
     """
 
-    def __init__(self, layers: Sequence[str] = ("conv3", "conv4", "conv5"), n_letters: int = 32, n_words: int = 256,
+    def __init__(self, layers: Sequence[str] | None = None, n_letters: int = 32, n_words: int = 256,
                  assignment: str = "soft", crop_size: tuple[int, int] = DEFAULT_SIZE, target_gsd_m: float = 0.05,
                  canonicalize: bool = True, half_turn: str = "brighter-left", colour_weight: float = 2.0,
-                 max_samples: int = 10000, max_fit_crops: int = 1000, backbone_weights: str | None = None,
-                 backbone_seed: int = 0, batch_size: int = 32, random_state: int = 0) -> None:
+                 max_samples: int = 10000, max_fit_crops: int = 1000, backbone: str = DEFAULT_BACKBONE,
+                 backbone_weights: str | None = None, backbone_seed: int = 0, batch_size: int = 32,
+                 random_state: int = 0) -> None:
         self.layers = layers
         self.n_letters = n_letters
         self.n_words = n_words
@@ -91,17 +94,24 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         self.colour_weight = colour_weight
         self.max_samples = max_samples
         self.max_fit_crops = max_fit_crops
+        self.backbone = backbone
         self.backbone_weights = backbone_weights
         self.backbone_seed = backbone_seed
         self.batch_size = batch_size
         self.random_state = random_state
 
+    @property
+    def tapped(self) -> tuple[str, ...]:
+        """The layers tapped: `layers`, or the backbone's default ones."""
+        return tuple(self.layers) if self.layers else backbone_class(self.backbone).DEFAULT_LAYERS
+
     def _check(self) -> None:
-        unknown = [name for name in self.layers if name not in TAPS]
+        kind = backbone_class(self.backbone)
+        kind.check_layers(self.tapped)
+        kind.check_size(*self.crop_size)
         checks = [
             (self.assignment in ASSIGNMENTS, f"assignment {self.assignment!r}: choose soft or hard"),
             (self.half_turn in HALF_TURNS, f"half_turn {self.half_turn!r}: choose one of {', '.join(HALF_TURNS)}"),
-            (len(self.layers) > 0 and not unknown, f"VGG-11 layers {list(self.layers)}: choose from {', '.join(TAPS)}"),
             (1 <= self.n_letters <= 512, f"n_letters {self.n_letters} must be 1 to 512"),
             (2 <= self.n_words <= 4096, f"n_words {self.n_words} must be 2 to 4096"),
             (self.colour_weight >= 0, f"colour weight {self.colour_weight} must be ≥ 0"),
@@ -111,11 +121,11 @@ class OmniModeler(TransformerMixin, BaseEstimator):
                 raise InputError(message)
 
     @property
-    def backbone(self) -> VGG11:
-        """The VGG-11 this encoder taps, loaded on first use (see `vgg.load_vgg11`)."""
-        if getattr(self, "_backbone", None) is None:
-            self._backbone = load_vgg11(self.backbone_weights, self.backbone_seed)
-        return self._backbone
+    def network(self) -> Backbone:
+        """The feature extractor of `backbone`, loaded on first use (see `backbones.load_backbone`)."""
+        if getattr(self, "_network", None) is None:
+            self._network = load_backbone(self.backbone, self.backbone_weights, self.backbone_seed)
+        return self._network
 
     # -- crops and features -----------------------------------------------------------------
 
@@ -143,9 +153,9 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
             views = [chunk, chunk[:, ::-1, ::-1]] if self.half_turn == "both" else [chunk]
-            taps = [self.backbone.tap(np.ascontiguousarray(v), tuple(self.layers)) for v in views]
+            taps = [self.network.tap(np.ascontiguousarray(v), self.tapped) for v in views]
             yield chunk, {name: torch.cat([t[name].permute(0, 2, 3, 1).flatten(1, 2) for t in taps], dim=1)
-                          .double().numpy() for name in self.layers}
+                          .double().numpy() for name in self.tapped}
 
     # -- fitting ----------------------------------------------------------------------------
 
@@ -161,12 +171,12 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             crops = [crops[i] for i in np.sort(rng.choice(len(crops), self.max_fit_crops, replace=False))]
         images = self._images(crops)
         quota = math.ceil(self.max_samples / len(images))
-        samples: dict[str, list[np.ndarray]] = {name: [] for name in self.layers}
+        samples: dict[str, list[np.ndarray]] = {name: [] for name in self.tapped}
         for _, features in self._batches(images):
             for name, f in features.items():
                 samples[name] += [row[np.sort(rng.choice(len(row), min(quota, len(row)), replace=False))] for row in f]
         self.layer_models_ = {}
-        for name in self.layers:
+        for name in self.tapped:
             x = np.concatenate(samples[name])
             if len(x) > self.max_samples:
                 x = x[np.sort(rng.choice(len(x), self.max_samples, replace=False))]
@@ -210,7 +220,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError("the Omni-Modeler is not fitted: call fit(crops) or from_state(state) first")
         out = []
         for chunk, features in self._batches(self._images(crops)):
-            blocks = [self._histograms(name, features[name]) for name in self.layers]
+            blocks = [self._histograms(name, features[name]) for name in self.tapped]
             if self.colour_weight > 0:
                 blocks.append(self.colour_weight * np.stack([centre_histogram(im) for im in chunk]))
             out.append(np.concatenate(blocks, axis=1))
@@ -225,27 +235,42 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError("the Omni-Modeler is not fitted: nothing to save")
         params = {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
                   if k != "backbone_weights"}
+        params["layers"] = list(self.tapped)  # explicit, so a later default cannot change what it means
+        net = self.network
         return {"format": ENCODER_FORMAT, "version": ENCODER_VERSION, "params": params,
-                "backbone": {"name": "vgg11", "id": self.backbone.backbone_id,
-                             "weights_sha256": self.backbone.weights_sha256},
+                "backbone": {"name": net.name, "id": net.backbone_id, "weights_sha256": net.weights_sha256,
+                             "config": dict(net.config),
+                             "taps": {name: {"channels": net.TAPS[name].channels, "stride": net.TAPS[name].stride}
+                                      for name in self.tapped}},
                 "layers": {name: m.to_json() for name, m in self.layer_models_.items()}}
 
     @classmethod
     def from_state(cls, state: dict, backbone_weights: str | None = None) -> "OmniModeler":
-        """Rebuild a fitted encoder; refuses a backbone whose weights differ from the ones it was fitted on."""
+        """Rebuild a fitted encoder on the same backbone; refuses one whose weights differ from the ones it
+        was fitted on (a dictionary made before backbones had names is a VGG-11 one)."""
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         if found != ENCODER_FORMAT:
             raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {ENCODER_FORMAT!r})")
         if state.get("version") != ENCODER_VERSION:
             raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSION}")
-        model = cls(**state["params"], backbone_weights=backbone_weights)
         expected = state["backbone"]
-        if backbone_weights is None and expected["id"].startswith("vgg11-random:"):
-            model._backbone = random_vgg11(model.backbone_seed)  # not whatever the hub cache holds now
-        if model.backbone.weights_sha256 != expected["weights_sha256"]:
+        params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **state["params"]}
+        if params["backbone"] != expected.get("name", params["backbone"]):
+            raise InputError(f"Omni-Modeler state names backbone {params['backbone']!r} in its params and "
+                             f"{expected.get('name')!r} in its backbone record")
+        try:
+            model = cls(**params, backbone_weights=backbone_weights)
+        except TypeError as e:
+            raise InputError(f"Omni-Modeler state has parameters this keyregion does not know ({e})") from e
+        model._check()
+        if model.backbone == "vgg11" and backbone_weights is None and expected["id"].startswith("vgg11-random:"):
+            # the seeded random VGG-11, not whatever the hub cache holds now
+            model._network = load_backbone("vgg11", None, model.backbone_seed, random_vgg=True)
+        net = model.network
+        if net.weights_sha256 != expected["weights_sha256"]:
             raise InputError(f"this encoder was fitted on backbone {expected['id']} (weights sha256 "
-                             f"{expected['weights_sha256'][:12]}); {model.backbone.backbone_id} differs: pass "
-                             f"the same VGG-11 weights file")
+                             f"{expected['weights_sha256'][:12]}); {net.backbone_id} differs: pass "
+                             f"the same {net.name} weights file (--backbone-weights)")
         model.layer_models_ = {name: LayerModel.from_json(d) for name, d in state["layers"].items()}
         return model
 

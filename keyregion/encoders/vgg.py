@@ -9,6 +9,7 @@ Keeping those indices means the official `vgg11-*.pth` file loads unchanged (its
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,16 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def tensor_sha256(state: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 of a state dict's names and float32 values (the same tensors give the same hash
+    whatever file or dtype they came from)."""
+    h = hashlib.sha256()
+    for key, value in state.items():
+        h.update(key.encode())
+        h.update(value.detach().contiguous().float().numpy().tobytes())
+    return h.hexdigest()
+
+
 class VGG11(nn.Module):
     """VGG-11 `features` with ImageNet normalisation and named ReLU taps.
 
@@ -62,11 +73,7 @@ class VGG11(nn.Module):
 
     @property
     def weights_sha256(self) -> str:
-        h = hashlib.sha256()
-        for key, value in self.features.state_dict().items():
-            h.update(key.encode())
-            h.update(value.detach().contiguous().float().numpy().tobytes())
-        return h.hexdigest()
+        return tensor_sha256(self.features.state_dict())
 
     def normalise(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
         """N×H×W×3 RGB uint8 (or N×3×H×W float in [0, 1]) → ImageNet-normalised N×3×H×W."""
@@ -113,22 +120,36 @@ def hub_weights() -> Path | None:
     return found[0] if found else None
 
 
-def _load_file(path: Path) -> VGG11:
+def read_state(path: Path, what: str, hint: str = "", key: str | None = None) -> dict:
+    """A torch state dict from a local file (`key`: the entry that holds it, where there is one), or an
+    InputError that names the file and what is wrong with it."""
     if not path.is_file():
-        raise InputError(f"VGG-11 weights file {path} not found: pass the torchvision vgg11 .pth file")
+        raise InputError(f"{what} weights file {path} not found{hint}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many kinds for a file that is not a checkpoint
-        raise InputError(f"VGG-11 weights file {path} is not a torch state dict ({type(e).__name__})") from e
+        raise InputError(f"{what} weights file {path} is not a torch state dict ({type(e).__name__})") from e
+    if key is not None and isinstance(state, dict) and key in state:
+        state = state[key]
     if not isinstance(state, dict):
-        raise InputError(f"VGG-11 weights file {path} holds a {type(state).__name__}, not a state dict")
+        raise InputError(f"{what} weights file {path} holds a {type(state).__name__}, not a state dict")
+    return state
+
+
+def load_strict(module: nn.Module, state: dict, path: Path, what: str, fits: str) -> None:
+    """`module.load_state_dict(state, strict=True)`, a mismatch told in one line naming the file."""
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        lines = str(e).splitlines()  # "Error(s) in loading state_dict for X:" then the first problem
+        raise InputError(f"{what} weights file {path} does not fit {fits}: {lines[min(1, len(lines) - 1)].strip()}") from e
+
+
+def _load_file(path: Path) -> VGG11:
+    state = read_state(path, "VGG-11", ": pass the torchvision vgg11 .pth file")
     features = {k: v for k, v in state.items() if isinstance(k, str) and k.startswith("features.")}
     model = VGG11()
-    try:
-        model.load_state_dict(features, strict=True)  # the model's own keys are exactly features.*
-    except RuntimeError as e:
-        lines = str(e).splitlines()  # "Error(s) in loading state_dict for VGG11:" then the first problem
-        raise InputError(f"VGG-11 weights file {path} does not fit VGG-11 features: {lines[min(1, len(lines) - 1)].strip()}") from e
+    load_strict(model, features, path, "VGG-11", "VGG-11 features")  # the model's own keys are exactly features.*
     model.backbone_id = f"vgg11-pretrained:{_file_sha256(path)[:12]}"
     return model.eval()
 

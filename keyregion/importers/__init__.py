@@ -19,13 +19,23 @@ from .common import (
     scaled_camera,
 )
 from .params import PARAM_IMAGE_SUFFIXES, import_params, read_params
-from .photos import SENSOR_WIDTH_MM, Photo, import_photos, photo_attitude, photo_camera, read_photo, xmp_values
+from .photos import (
+    HEIGHT_TAGS,
+    SENSOR_WIDTH_MM,
+    Photo,
+    import_photos,
+    photo_attitude,
+    photo_camera,
+    read_photo,
+    track_headings,
+    xmp_values,
+)
 from .video import CSV_COLUMNS, CSV_OPTIONAL, Telemetry, import_video, read_srt, read_telemetry_csv, resample
 
 __all__ = [
-    "CSV_COLUMNS", "CSV_OPTIONAL", "DEFAULT_HFOV_DEG", "PARAM_IMAGE_SUFFIXES", "PHOTO_SUFFIXES", "SENSOR_WIDTH_MM",
-    "FrameWriter", "ImportSummary", "Photo", "Telemetry", "TelemetryError",
+    "CSV_COLUMNS", "CSV_OPTIONAL", "DEFAULT_HFOV_DEG", "HEIGHT_TAGS", "PARAM_IMAGE_SUFFIXES", "PHOTO_SUFFIXES",
+    "SENSOR_WIDTH_MM", "FrameWriter", "ImportSummary", "Photo", "Telemetry", "TelemetryError",
     "camera_attitude", "import_params", "import_photos", "import_video", "lens_camera", "photo_attitude",
     "photo_camera", "read_params", "read_photo", "read_srt", "read_telemetry_csv", "resample", "scaled_camera",
-    "xmp_values",
+    "track_headings", "xmp_values",
 ]

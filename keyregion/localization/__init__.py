@@ -3,19 +3,21 @@
 - `config.py`      `LocateConfig`, every knob of the key-region fix
 - `identities.py`  re-identification: `IdentityIndex` (k-NN vote, guided matching) → `Match`
 - `pose.py`        `solve_ground_pose`: matches → `Fix` (IMU-rectified similarity or PnP)
+- `chain.py`       `FrameChain`: the matches of consecutive frames behind one pose
 - `localizers.py`  the `Localizer` protocol and its `Prior`; key-region, keypoint, fallback
 - `factory.py`     `build_localizer(mode, ...)`: a localizer from what the user gave
 - `loop.py`        `locate_flight`: frames → fixes → Kalman filter → track points
 """
 
-from .config import LocateConfig
+from .chain import FrameChain
+from .config import ChainConfig, LocateConfig
 from .factory import KEY_REGION, build_localizer, localizer_modes
 from .identities import IdentityIndex, Match
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer, Prior
 from .loop import INIT_SIGMA_M, FrameResult, locate_flight, stage_seconds
 from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offsets, solve_ground_pose, tilted_pose
 
-__all__ = ["INIT_SIGMA_M", "KEY_REGION", "FallbackLocalizer", "Fix", "FrameResult", "IdentityIndex",
-           "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer", "Match", "Prior", "build_localizer",
+__all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "Fix", "FrameChain", "FrameResult",
+           "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer", "Match", "Prior", "build_localizer",
            "choose_pose", "level_pose", "locate_flight", "localizer_modes", "predicted_ground", "rectified_offsets",
            "solve_ground_pose", "stage_seconds", "tilted_pose"]

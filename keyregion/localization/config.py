@@ -2,9 +2,27 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class ChainConfig:
+    """`frames` 1 turns chaining off. `min_inliers` 30 and `ransac_px` 4: two photos of one
+    line share hundreds of keypoint matches; a relation from fewer is not trusted with cars'
+    pixel positions. `max_features` 4000 at ~1600 px frames keeps matching under a second."""
+
+    frames: int = 1
+    engine: str = "sift"
+    max_features: int = 4000
+    ransac_px: float = 4.0
+    min_inliers: int = 30
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise InputError(f"--chain-frames {self.frames} must be at least 1 (1: each frame alone)")
 
 
 @dataclass(frozen=True)
@@ -24,7 +42,8 @@ class LocateConfig:
     degrees, a wrong fit by anything. `search_margin_m` 15: once locked, identities within the
     predicted footprint plus this (and 3 sigma) are searched. `guide_margin_m` 2: how far from
     its predicted ground point (plus 3 sigma) a car's identity may be in guided matching, a
-    little less than the spacing of parked cars.
+    little less than the spacing of parked cars. `chain`: where a frame's own matches give no
+    pose, the matches of its last `chain.frames` frames together (`chain.py`).
     """
 
     k: int = 5
@@ -42,6 +61,7 @@ class LocateConfig:
     sigma_floor_m: float = 0.5
     trusted_inliers: int = 10
     seed: int = 0
+    chain: ChainConfig = field(default_factory=ChainConfig)
 
     def __post_init__(self) -> None:
         checks = [

@@ -24,7 +24,8 @@ from .config import LocateConfig
 @dataclass(frozen=True)
 class Match:
     """A detection re-identified as a dictionary identity (by appearance, or `guided` by the
-    predicted position)."""
+    predicted position); `frames_ago` > 0: made in an earlier frame of a chain, `image_uv`
+    carried into this frame's pixels (`chain.py`)."""
 
     detection: int
     identity: int
@@ -32,6 +33,7 @@ class Match:
     image_uv: tuple[float, float]
     ground_en: tuple[float, float]
     guided: bool = False
+    frames_ago: int = 0
 
 
 class IdentityIndex:

@@ -28,6 +28,7 @@ from ..encoders import OmniModeler
 from ..flight import TelemetryRow
 from ..geo import LocalFrame, ReferenceMap
 from ..registration import Registrar, Tracker, camera_position
+from .chain import FrameChain
 from .config import LocateConfig
 from .identities import IdentityIndex, Match
 from .pose import Fix, predicted_ground, solve_ground_pose
@@ -78,6 +79,7 @@ class KeyRegionLocalizer:
                  backbone_weights: str | None = None) -> None:
         self.camera, self.config = camera, config
         self.index = IdentityIndex(dictionary, config)
+        self.chain = FrameChain(config.chain) if config.chain.frames > 1 else None
         self.encoder = OmniModeler.from_state(dictionary.encoder, backbone_weights)
         self.frame = self.index.frame
         # the mapping flight's height sizes the search around a prior when the barometer is silent
@@ -90,22 +92,39 @@ class KeyRegionLocalizer:
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
         """Encode the frame's strongest cars, re-identify them (by appearance; around a prior
-        with a heading also by position), and solve the pose."""
+        with a heading also by position), and solve the pose; where that gives none, with the
+        matches of the frames before it too (`chain`)."""
         cfg, clock = self.config, _Stopwatch(times)
         dets = sorted(detections, key=lambda d: -d.score)[: cfg.max_queries]
-        if len(dets) < cfg.min_inliers:
-            return Fix(False, f"{len(dets)} cars in view", detections=len(detections))
+        few = Fix(False, f"{len(dets)} cars in view", detections=len(detections))
+        if len(dets) < cfg.min_inliers and self.chain is None:
+            return few
+        matches = self._matches(image, dets, row, prior, clock) if dets else []
+        fix = solve_ground_pose(matches, self.camera, row, cfg, len(detections)) if len(dets) >= cfg.min_inliers \
+            else few
+        clock.lap("pose")
+        if self.chain is None:
+            return fix
+        if fix.ok:
+            self.chain.restart(image, matches)
+            return fix
+        chained = self.chain.extend(image, matches)
+        joint = solve_ground_pose(chained, self.camera, row, cfg, len(detections)) if len(chained) > len(matches) \
+            else fix
+        clock.lap("chain")
+        # several frames' matches back it, but through a homography: the filter's gate has the last word
+        return replace(joint, model=f"{joint.model}+chain", trusted=False) if joint.ok else fix
+
+    def _matches(self, image: np.ndarray, dets: Sequence[Detection], row: TelemetryRow, prior: Prior | None,
+                 clock: _Stopwatch) -> list[Match]:
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         descriptors = self.encoder.transform([self.encoder.prepare(image, d.bbox, gsd) for d in dets])
         clock.lap("encode")
         matched = self.index.match(descriptors, self._candidates(prior, row.alt_m))
         guided = self._guided(descriptors, dets, row, prior, matched)
-        matches = [Match(q, i, p, dets[q].center, tuple(self.index.centers[i]), g)
-                   for g, found in ((False, matched), (True, guided)) for q, i, p in found]
         clock.lap("match")
-        fix = solve_ground_pose(matches, self.camera, row, cfg, len(detections))
-        clock.lap("pose")
-        return fix
+        return [Match(q, i, p, dets[q].center, tuple(self.index.centers[i]), g)
+                for g, found in ((False, matched), (True, guided)) for q, i, p in found]
 
     def _candidates(self, prior: Prior | None, height_m: float | None) -> np.ndarray | None:
         """Identities within the footprint around the prior, plus 3 sigma and `search_margin_m`
