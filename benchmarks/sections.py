@@ -301,7 +301,9 @@ def reid_section(work: Path) -> list[str]:
             f"({seconds / 60:.0f} min on this machine). Top-1 re-identification with the Omni-Modeler's defaults "
             "(32 letters, 256 words, soft histograms + HSV block, crops at 0.05 m/px, long axis horizontal, "
             "brighter half left) on each backbone, fitted on each protocol's own crops without labels; the last "
-            f"row is the HSV colour histogram alone. Shipped default: `{DEFAULT_BACKBONE}`.", "",
+            f"row is the HSV colour histogram alone. Shipped default: `{DEFAULT_BACKBONE}`; another backbone becomes "
+            "the default only if it is clearly better on the real data and not worse on the simulator (see the "
+            "paired counts below).", "",
             "- **uas-columbus** (real, evaluation only): per sequence, gallery = every tracked car of the first "
             "frame, queries = the same tracks in the last frame, as they are, turned 180° and turned by a seeded "
             "random angle about the box (two sequences pooled).",

@@ -80,7 +80,7 @@ def _latlon(ctx, param, value):
 @detector_options
 @detections_option
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
-              help="The VGG-11 weights the dictionary was built with, if not the default backbone.")
+              help="The backbone weights the dictionary was built with, if not its backbone's default (checked by hash).")
 @overwrite_option
 @quiet_option
 @json_option
