@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from keyregion.detection import Detection, read_detections, write_detections
+from keyregion.detection import Detection, FileDetections, read_detections, write_detections
 from keyregion.errors import InputError
 
 
@@ -33,6 +33,12 @@ def test_coco_results_list_maps_frame_numbers_to_frame_files(tmp_path):
 def test_a_folder_of_per_image_files_is_read_by_stem(tmp_path):
     (tmp_path / "000007.json").write_text(json.dumps([{"bbox_xyxy": [0, 0, 4, 4], "score": 1.0}]))
     assert list(read_detections(tmp_path)) == ["000007"]
+
+
+def test_a_pipeline_finds_a_frames_detections_in_its_per_image_file(tmp_path):
+    (tmp_path / "000007.json").write_text(json.dumps([{"bbox_xyxy": [0, 0, 4, 4], "score": 1.0}]))
+    source = FileDetections(tmp_path, ["000006.jpg", "000007.jpg"])
+    assert [d.bbox for d in source("000007.jpg")] == [(0.0, 0.0, 4.0, 4.0)] and source("000006.jpg") == []
 
 
 @pytest.mark.parametrize("doc, message", [

@@ -43,7 +43,10 @@ class FileDetections:
 
     def __init__(self, path: str | Path, frame_names: Sequence[str]) -> None:
         self.path = Path(path)
-        self.by_name = read_detections(self.path)
+        # a folder of per-image files is keyed by stem (`000007.json`): name them as the frames are
+        stems = {Path(name).stem: name for name in frame_names}
+        self.by_name = {(stems.get(key, key) if not Path(key).suffix else key): dets
+                        for key, dets in read_detections(self.path).items()}
         if frame_names and not set(frame_names) & set(self.by_name):
             example = next(iter(self.by_name), "nothing")
             raise InputError(f"{self.path}: lists none of this flight's frames (it has {example!r}, the flight "
