@@ -11,12 +11,12 @@ a file no rule covers stops the script, so a new file has to be placed on purpos
 from __future__ import annotations
 
 import argparse
-import hashlib
 import re
 from dataclasses import dataclass
 from fnmatch import fnmatch
 from pathlib import Path
 
+from keyregion.fileio import file_sha256
 from keyregion.datasets import DataFile, DataSet, Part, manifest_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -98,11 +98,6 @@ SPECS = {
 }
 
 
-def sha256(path: Path) -> str:
-    with path.open("rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
 def pinned(readme: Path) -> tuple[str, list[str]]:
     """The source repository and its pinned commits, in the order the README names them."""
     text = readme.read_text(encoding="utf-8")
@@ -123,7 +118,7 @@ def covered(rule: Copied, path: str) -> str | None:
 
 
 def describe(path: str, folder: Path, spec: Spec, commits: list[str]) -> DataFile:
-    size, digest = (folder / path).stat().st_size, sha256(folder / path)
+    size, digest = (folder / path).stat().st_size, file_sha256(folder / path)
     for made in spec.made:
         if fnmatch(path, made.pattern):
             return DataFile(path, size, digest, made.kind, note=made.note.format(stem=Path(path).stem))

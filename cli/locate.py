@@ -15,7 +15,7 @@ from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.errors import InputError
 from keyregion.filtering import FilterConfig
-from keyregion.flight import Flight, frame_name, read_truth
+from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
 from keyregion.localization import (KEY_REGION, ChainConfig, LocateConfig, build_localizer, locate_flight,
                                     localizer_modes, stage_seconds)
@@ -101,7 +101,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
                                                     chain=ChainConfig(frames=chain_frames)), fallback=fallback,
                                 engine_options=None if weights_path is None else {"weights": str(weights_path)},
                                 backbone_weights=backbone_weights, progress=not quiet)
-    source = detection_source([frame_name(f) for f in flight.frames], detector, detections_path) \
+    source = detection_source(flight.frame_names, detector, detections_path) \
         if mode == KEY_REGION else None
     if mavlink_url:
         parse_url(mavlink_url)  # a bad URL fails before any frame is processed

@@ -11,7 +11,7 @@ from keyregion.calibration import Calibration, CalibrationConfig
 from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.encoders import BACKBONES, DEFAULT_BACKBONE, OmniModeler
-from keyregion.flight import Flight, frame_name
+from keyregion.flight import Flight
 from keyregion.geo import ReferenceMap
 from keyregion.georeference import GEOREF_METHODS, flight_georeferencer
 from keyregion.mapping import MappingConfig, map_flight
@@ -68,7 +68,7 @@ def map_command(flight_path, output, map_path, georef, self_calibrate, index_pat
     ref_map = ReferenceMap.open(map_path) if map_path else None
     config = MappingConfig(iou_threshold=iou_threshold, min_detections=min_detections, min_support=min_support,
                            views_per_identity=views_per_identity, encoder={"random_state": seed})
-    source = detection_source([frame_name(f) for f in flight.frames], detector, detections_path)
+    source = detection_source(flight.frame_names, detector, detections_path)
     encoder = None
     if encoder_from:
         encoder = OmniModeler.from_state(IdentityDictionary.load(encoder_from).encoder, backbone_weights)

@@ -102,6 +102,11 @@ class Flight:
     def frames(self) -> list[int]:
         return [row.frame for row in self.telemetry]
 
+    @property
+    def frame_names(self) -> list[str]:
+        """The frames' file names, as detections files key them."""
+        return [frame_name(f) for f in self.frames]
+
     def frame_path(self, frame: int) -> Path:
         return self.root / "frames" / frame_name(frame)
 

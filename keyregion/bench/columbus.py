@@ -20,7 +20,7 @@ from pathlib import Path
 from ..calibration import GPS_NOISE_M, MAX_SCALE_CHANGE, CalibrationConfig
 from ..fileio import write_json
 from ..flight import Flight, frame_name
-from .ilkeston import sub_flight, write_truth
+from .flights import sub_flight, write_truth
 from .runner import kr
 from .tables import Column, Table
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from .flights import CrossLine, cross_line, import_flight
-from .flights import sub_flight, write_truth  # noqa: F401  (columbus.py takes them from here)
 from .runner import kr
 
 MAX_WIDTH = 1600  # 4000 px at ~110 m (fx 2667 px): 0.10 m/px

@@ -266,7 +266,6 @@ def flight_sightings(flight_dir: str | Path, cache: str | Path | None = None) ->
     else:
         from ..calibration import CalibrationConfig
         from ..detection import detection_source
-        from ..flight import frame_name
         from ..georeference import flight_georeferencer
         from ..mapping import MappingConfig, ground_detections
 
@@ -276,7 +275,7 @@ def flight_sightings(flight_dir: str | Path, cache: str | Path | None = None) ->
             kept = {"refused": "self-calibration not used: " + (calibration.reason if calibration else
                                                                  "no overlapping photos matched")}
         else:
-            source = detection_source([frame_name(f) for f in flight.frames])
+            source = detection_source(flight.frame_names)
             _, found, _ = ground_detections(flight, georef, source, MappingConfig(), progress=False)
             line_of = {f: line for line, frames in flight_photo_lines(flight).items() for f in frames}
             kept = {"sightings": [{"frame": d.frame, "line": line_of[d.frame], "bbox": [float(v) for v in d.bbox_xyxy],

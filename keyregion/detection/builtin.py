@@ -9,7 +9,6 @@ Regenerate the export after retraining: `python -m keyregion.detection.builtin [
 
 from __future__ import annotations
 
-import hashlib
 import io
 import warnings
 from pathlib import Path
@@ -20,6 +19,7 @@ from sahi.models.base import DetectionModel
 from sahi.prediction import ObjectPrediction
 from torch import Tensor
 
+from ..fileio import file_sha256
 from .carnet import WEIGHTS_PATH, load_carnet, predict
 
 OUTPUTS = ("heatmap", "size", "offset")
@@ -76,10 +76,6 @@ class OnnxCarNet:
         return {name: torch.from_numpy(value) for name, value in zip(OUTPUTS, outputs)}
 
 
-def _digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def load_onnx_carnet(weights: str | Path | None = None) -> OnnxCarNet | None:
     """The ONNX Runtime model for these weights, or None (torch then): no onnxruntime, no export, or a stale one."""
     weights = Path(weights) if weights is not None else WEIGHTS_PATH
@@ -92,7 +88,7 @@ def load_onnx_carnet(weights: str | Path | None = None) -> OnnxCarNet | None:
         return None
     try:
         model = OnnxCarNet(path)
-        fresh = model.session.get_modelmeta().custom_metadata_map.get(DIGEST_KEY) == _digest(weights)
+        fresh = model.session.get_modelmeta().custom_metadata_map.get(DIGEST_KEY) == file_sha256(weights)
     except Exception:  # noqa: BLE001 (a truncated or foreign file, whatever ONNX Runtime raises: torch still works)
         fresh = False
     if not fresh:
@@ -126,7 +122,7 @@ def export_onnx(weights: str | Path | None = None) -> Path:
                           input_names=["image"], output_names=list(OUTPUTS),
                           dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, **dict.fromkeys(OUTPUTS, maps)})
     proto = onnx.load_from_string(buffer.getvalue())
-    onnx.helper.set_model_props(proto, {DIGEST_KEY: _digest(weights)})
+    onnx.helper.set_model_props(proto, {DIGEST_KEY: file_sha256(weights)})
     onnx.checker.check_model(proto)
     out = weights.with_suffix(".onnx")
     onnx.save(proto, out)

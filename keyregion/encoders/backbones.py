@@ -23,6 +23,7 @@ files (the registry packages carry them); nothing is downloaded.
 from __future__ import annotations
 
 import importlib.util
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -33,8 +34,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
+from ..fileio import file_sha256
 from .vgg import TAPS as VGG_TAPS
-from .vgg import VGG11, _file_sha256, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
+from .vgg import VGG11, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
 
 DEFAULT_BACKBONE = "vgg11"
 
@@ -54,7 +56,7 @@ def _as_float(images: np.ndarray | torch.Tensor) -> torch.Tensor:
     return images
 
 
-class Backbone:
+class Backbone(ABC):
     """What the Omni-Modeler needs of a feature extractor (subclasses fill in the class constants)."""
 
     name: ClassVar[str]
@@ -66,11 +68,13 @@ class Backbone:
     config: dict                       # plain JSON that rebuilds it with `load_backbone(name, ...)`
 
     @property
+    @abstractmethod
     def weights_sha256(self) -> str:
-        raise NotImplementedError
+        """SHA-256 of the weights the network runs with (a dictionary records it)."""
 
+    @abstractmethod
     def _run(self, x: torch.Tensor, want: set[str]) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
+        """The tapped maps named in `want` for a float batch."""
 
     @classmethod
     def check_layers(cls, layers) -> None:
@@ -146,12 +150,13 @@ class _KorniaBackbone(Backbone):
         self.net = self._build()
         load_strict(self.net, read_state(path, self.name, key=self.STATE_KEY), path, self.name, self.name)
         self.net.eval()
-        self.backbone_id = f"{self.name}:{_file_sha256(path)[:12]}"
+        self.backbone_id = f"{self.name}:{file_sha256(path)[:12]}"
         self.config = {"weights_file": path.name}
         self._sha256: str | None = None
 
+    @abstractmethod
     def _build(self) -> nn.Module:
-        raise NotImplementedError
+        """The bare network, before its weights are loaded."""
 
     @property
     def weights_sha256(self) -> str:

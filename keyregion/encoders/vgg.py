@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..fileio import file_sha256
 
 CONFIG = (64, "M", 128, "M", 256, 256, "M", 512, 512, "M", 512, 512, "M")
 CONVS = (0, 3, 6, 8, 11, 13, 16, 18)
@@ -36,14 +37,6 @@ def _features() -> nn.Sequential:
             layers += [nn.Conv2d(channels, v, kernel_size=3, padding=1), nn.ReLU(inplace=False)]
             channels = v
     return nn.Sequential(*layers)
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def tensor_sha256(state: Mapping[str, torch.Tensor]) -> str:
@@ -150,7 +143,7 @@ def _load_file(path: Path) -> VGG11:
     features = {k: v for k, v in state.items() if isinstance(k, str) and k.startswith("features.")}
     model = VGG11()
     load_strict(model, features, path, "VGG-11", "VGG-11 features")  # the model's own keys are exactly features.*
-    model.backbone_id = f"vgg11-pretrained:{_file_sha256(path)[:12]}"
+    model.backbone_id = f"vgg11-pretrained:{file_sha256(path)[:12]}"
     return model.eval()
 
 
