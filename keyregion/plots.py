@@ -183,7 +183,10 @@ def plot_errors(path: str | Path, points: Sequence[TrackPoint]) -> Path:
         ax.axhline(summary["median_error_m"], color="#d62728", linestyle=":", linewidth=1.2,
                    label=f"median {summary['median_error_m']:.2f} m")
     else:
-        ax.text(0.5, 0.5, "no error_m in this track (localize with truth to get errors)", transform=ax.transAxes,
+        positioned = any(p.lat is not None for p in points)
+        why = "no error_m in this track (localize with truth to get errors)" if positioned else \
+            "no frame has a position (no fix, no coasting): no error to show"
+        ax.text(0.5, 0.5, why, transform=ax.transAxes,
                 ha="center", va="center", color="#555555")
     ax.set_ylim(bottom=0.0)
     ax.set_xlabel("time (s)")
