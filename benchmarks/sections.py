@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from keyregion.bench.paper import Plan, Setup, locate, prepare, table1, table2, table3
-from keyregion.bench.real import cats_vehicles, default_data
+from keyregion.bench.real import aerial_cars, cats_vehicles, default_data
 from keyregion.bench.runner import Steps, kr, machine
 from keyregion.plots import save_png
 
@@ -48,6 +48,20 @@ def folder_mb(path: Path) -> float:
 def _mapped(work: Path) -> Setup:
     """The full paper setup, its map index and the Flight Path #1 dictionary (made once per work folder)."""
     return prepare(work, Plan.make(), Steps())
+
+
+def paper_setup(work: Path) -> Path:
+    """`kr-sim paper` in the work folder, made by the first section that needs it
+    ($KEYREGION_BENCH_PAPER: an existing one, e.g. to redo one section without re-simulating)."""
+    import os
+
+    setup = work / "paper0"
+    given = os.environ.get("KEYREGION_BENCH_PAPER")
+    if given and not setup.exists():
+        setup.symlink_to(Path(given).resolve())
+    if not setup.exists():
+        kr("kr-sim", "paper", str(setup))
+    return setup
 
 
 def simulator_section(work: Path, repeats: int = 3) -> list[str]:
@@ -115,7 +129,7 @@ def detection_section(work: Path) -> list[str]:
     from keyregion.sim.paper import paper_flights
     from keyregion.sim.world import load_world
 
-    setup = work / "paper0"
+    setup = paper_setup(work)
     world = load_world(setup / "world")
     flights = {"200 ft, blur 0": setup / "fp2_200ft", "300 ft, blur 0": setup / "fp2_300ft"}
     for name in ("fp2_200ft", "fp2_300ft"):
@@ -151,11 +165,12 @@ def detection_section(work: Path) -> list[str]:
             mark = " (default)" if config == default else ""
             lines.append(f"| {size}{mark} | {config.overlap} | {'yes' if standard else 'no'} | {s.ap:.3f} | "
                          f"{np.median(times):.0f} |")
-    # the real gap: nadir street crops, evaluation only (no licence: never trained on)
-    real = default_data() / "cats-vehicles"
-    if real.is_dir():
-        lines += ["", "Real imagery, `cats-vehicles` (evaluation only):", "",
-                  *cats_vehicles(real, work)[0].markdown(machine(), heading=False)]
+    # the real gap: nadir street images, evaluation only (never trained on)
+    for folder, check in (("cats-vehicles", cats_vehicles), ("aerial-cars", aerial_cars)):
+        real = default_data() / folder
+        if real.is_dir():
+            lines += ["", f"Real imagery, `{folder}` (evaluation only):", "",
+                      *check(real, work)[0].markdown(machine(), heading=False)]
     return lines + [""]
 
 
@@ -165,9 +180,7 @@ def pipeline_section(work: Path) -> list[str]:
     from keyregion.evaluation import flight_cars, identity_scores
     from keyregion.mapping import MappingConfig
 
-    setup = work / "paper0"
-    if not setup.exists():
-        kr("kr-sim", "paper", str(setup))
+    setup = paper_setup(work)
     ref_map, dictionary = setup / "world" / "map.tif", work / "fp1.json"
     index = work / "map_index.npz"
     start = time.perf_counter()
@@ -277,9 +290,7 @@ def reid_section(work: Path) -> list[str]:
                                       crossline_flight, crossline_summary, format_table)
     from keyregion.encoders import BACKBONES, DEFAULT_BACKBONE
 
-    setup = work / "paper0"
-    if not setup.exists():
-        kr("kr-sim", "paper", str(setup))
+    setup = paper_setup(work)
     data = default_data()
     columbus = data / "uas-columbus"
     crosslines, notes = {}, []
@@ -377,7 +388,7 @@ def mavlink_section(work: Path) -> list[str]:
 def _cross_line(prefix: str, cross) -> list[str]:
     """A data set's split table, then kr-locate's track and error pictures of each split (copied to docs/img)."""
     heads, cells = [], {"track": [], "errors": []}
-    for run in cross.runs:
+    for run in (r for r in cross.runs if r.chain_frames == 1):   # the pictures of photo-by-photo localization
         heads.append(f"line {run.split.target} from lines {' + '.join(map(str, run.split.mapped))}")
         for kind, made in run.pictures.items():
             name = f"{prefix}_line{run.split.target}_{kind}.png"
@@ -455,10 +466,61 @@ def quick_section(work: Path) -> list[str]:
     return lines + ["", f"({len(summary['tables'])} tables; the full sweeps are in the sections above.)", ""]
 
 
+class _BusyCore:
+    """One process spinning on a core for the duration (the companion computer's other work)."""
+
+    def __enter__(self) -> "_BusyCore":
+        import subprocess
+        import sys
+
+        self.process = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.process.kill()
+        self.process.wait()
+
+
+def speed_section(work: Path) -> list[str]:
+    """kr-locate and kr-map per stage, torch and ONNX Runtime encoders in the same run, quiet and with a core busy."""
+    import contextlib
+    import os
+
+    setup = paper_setup(work)
+    ref_map, dictionary = setup / "world" / "map.tif", work / "speed_fp1.json"
+    kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
+       "-o", str(dictionary))
+    rows = []
+    for runtime in ("torch", "onnx"):
+        os.environ["KEYREGION_RUNTIME"] = runtime
+        for busy in (False, True):
+            with _BusyCore() if busy else contextlib.nullcontext():
+                t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(dictionary), "-o",
+                       str(work / f"speed_{runtime}_{busy}.csv"), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
+            st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
+            rows.append(f"| kr-locate key-region, 300 ft | {runtime} | {'one busy' if busy else 'quiet'} | "
+                        f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f} | "
+                        f"{t['fps']:.2f} | {t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
+        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
+               "-o", str(work / f"speed_{runtime}.json"))
+        st = m["stage_seconds"]
+        rows.append(f"| kr-map, 172 frames | {runtime} | quiet | " + ", ".join(f"{k} {v:.1f} s" for k, v in st.items())
+                    + f" | {m['fps']:.2f} | {m['identities']} identities |")
+    os.environ.pop("KEYREGION_RUNTIME")
+    return ["## Speed: per stage, torch against ONNX Runtime encoders (same run, same machine)", "",
+            f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720). `KEYREGION_RUNTIME=torch` is the code path "
+            "before the ONNX encoder; `onnx` the default now. \"One busy\": a process spinning on one of the cores "
+            "throughout. kr-locate: median ms per frame, detect / encode / match / pose; kr-map: seconds per "
+            "stage over the flight.", "",
+            "| command | encoder runtime | other load | per stage | frames/s | accuracy (lock, mean error) |",
+            "|---|---|---|---|---|---|", *rows,
+            "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s.", ""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
-            "columbus": columbus_section, "quick": quick_section}
+            "columbus": columbus_section, "quick": quick_section, "speed": speed_section}
 
 
 def main(target: str, only: list[str]) -> None:

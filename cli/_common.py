@@ -12,9 +12,12 @@ from pathlib import Path
 
 import click
 
+from keyregion import progress
 from keyregion.detection import DETECTORS, DetectorSpec, SliceConfig
 from keyregion.detection.sliced import MATCH_METRICS, POSTPROCESS_TYPES
 from keyregion.errors import InputError
+
+from . import ending_on_signals
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object on stdout (last line).")
 overwrite_option = click.option("--overwrite", is_flag=True, help="Replace OUT if it exists (atomically, only on success).")
@@ -62,31 +65,39 @@ def detector_options(command: Callable) -> Callable:
 
 
 def entry_point(command: click.Command, prog: str) -> Callable[[Sequence[str] | None], None]:
-    """Wrap a click command: exit 0 ok, 2 bad input (one line, no traceback), 1 failure."""
+    """Wrap a click command: exit 0 ok, 2 bad input (one line, no traceback), 1 failure, 128 + the
+    signal when a signal ended it (130 for Ctrl-C; see `ending_on_signals`)."""
 
     def main(argv: Sequence[str] | None = None) -> None:
-        try:
-            code = command.main(args=list(argv) if argv is not None else None, prog_name=prog, standalone_mode=False)
-        except click.exceptions.Abort:
-            click.echo(f"{prog}: aborted", err=True)
-            sys.exit(1)
-        except click.ClickException as exc:
-            click.echo(f"{prog}: error: {exc.format_message()} (see {prog} --help)", err=True)
-            sys.exit(exc.exit_code)
-        except InputError as exc:
-            click.echo(f"{prog}: error: {exc}", err=True)
-            sys.exit(2)
-        except KeyboardInterrupt:
-            click.echo(f"{prog}: interrupted", err=True)
-            sys.exit(130)
-        except Exception as exc:  # a failure of ours, not of the input: say so, keep it to one line
-            if os.environ.get("KEYREGION_DEBUG"):
-                traceback.print_exc()
-            click.echo(f"{prog}: failed: {type(exc).__name__}: {exc} (set KEYREGION_DEBUG=1 for a traceback)", err=True)
-            sys.exit(1)
-        sys.exit(code if isinstance(code, int) else 0)
+        with ending_on_signals(prog), progress.labelled(prog):
+            _run(command, prog, argv)
 
     return main
+
+
+def _run(command: click.Command, prog: str, argv: Sequence[str] | None) -> None:
+    """The command, each way it can end turned into its exit status and at most one line."""
+    try:
+        code = command.main(args=list(argv) if argv is not None else None, prog_name=prog, standalone_mode=False)
+    except click.exceptions.Abort as exc:  # click's word for a KeyboardInterrupt (or EOF at a prompt)
+        interrupted = isinstance(exc.__context__, KeyboardInterrupt)
+        click.echo(f"{prog}: {'interrupted' if interrupted else 'aborted'}", err=True)
+        sys.exit(130 if interrupted else 1)
+    except click.ClickException as exc:
+        click.echo(f"{prog}: error: {exc.format_message()} (see {prog} --help)", err=True)
+        sys.exit(exc.exit_code)
+    except InputError as exc:
+        click.echo(f"{prog}: error: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        click.echo(f"{prog}: interrupted", err=True)
+        sys.exit(130)
+    except Exception as exc:  # a failure of ours, not of the input: say so, keep it to one line
+        if os.environ.get("KEYREGION_DEBUG"):
+            traceback.print_exc()
+        click.echo(f"{prog}: failed: {type(exc).__name__}: {exc} (set KEYREGION_DEBUG=1 for a traceback)", err=True)
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 def report(summary: dict, as_json: bool, lines: Sequence[str] = ()) -> None:

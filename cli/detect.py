@@ -9,6 +9,7 @@ import click
 
 from keyregion.detection import write_detections
 from keyregion.detection.sliced import detect_images
+from keyregion.fileio import atomic_files
 from keyregion.flight import image_sources, read_image
 from keyregion.plots import draw_detections, save_png
 
@@ -29,10 +30,11 @@ def detect(input_path, output, overlay, detector, quiet, as_json) -> None:
     start = time.perf_counter()
     detections = detect_images(source.model, images, source.config, progress=not quiet)
     seconds = time.perf_counter() - start
-    write_detections(output, detections)
     busiest = max(images, key=lambda p: len(detections[p.name]))
     overlay = overlay or output.with_name(output.stem + "_overlay.png")
-    save_png(overlay, draw_detections(read_image(busiest), detections[busiest.name]))
+    with atomic_files([output, overlay]) as stage:  # the two replace the old ones together
+        write_detections(stage(output), detections)
+        save_png(stage(overlay), draw_detections(read_image(busiest), detections[busiest.name]))
     total = sum(len(d) for d in detections.values())
     summary = {"images": len(images), "detections": total, "per_image": round(total / len(images), 2),
                "detector": detector.name, "slicing": detector.slicing.to_json(), "seconds": round(seconds, 2),

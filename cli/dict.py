@@ -11,6 +11,7 @@ from keyregion.dictionary import merge as merge_dictionaries
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
 from keyregion.plots import draw_identities
+from keyregion.text import printable
 
 from ._common import entry_point, json_option, overwrite_option, report
 
@@ -34,12 +35,14 @@ def info(path, png, map_path, as_json) -> None:
         raise InputError("--map is the background of the picture: give --png OUT.png too")
     dictionary = IdentityDictionary.load(path)
     s = dictionary.summary()
+    text = {k: printable(v) for k, v in s.items() if isinstance(v, str)}  # the file's strings: no terminal escapes
     merged = f" + {s['flights'] - 1} merged" if s["flights"] > 1 else ""
-    lines = [(f"{path}: {s['identities']} identities, {s['detections']} detections ({s['avg_detections']} per "
-              f"identity, at most {s['max_detections']}), descriptors of {s['descriptor_dim']} numbers"),
-             (f"flight {s['flight']}{merged}: {s['registered_frames']}/{s['frames']} frames registered by "
-              f"{s['georef']}; created {s['created']}"),
-             (f"encoder {s['encoder']} on {', '.join(s['encoder_layers'])}; detector {s['detector']}; "
+    lines = [(f"{printable(path)}: {s['identities']} identities, {s['detections']} detections "
+              f"({s['avg_detections']} per identity, at most {s['max_detections']}), descriptors of "
+              f"{s['descriptor_dim']} numbers"),
+             (f"flight {text['flight']}{merged}: {s['registered_frames']}/{s['frames']} frames registered by "
+              f"{text['georef']}; created {text['created']}"),
+             (f"encoder {text['encoder']} on {printable(', '.join(s['encoder_layers']))}; detector {text['detector']}; "
               f"IoU threshold {s['iou_threshold']}")]
     if s["area_m2"] is not None:
         lines.append(f"area {s['area_m2']:.0f} m² ({s['extent_m'][0]:.0f} m east × {s['extent_m'][1]:.0f} m north); "
@@ -65,7 +68,7 @@ def validate(path, as_json) -> None:
         raise
     s = dictionary.summary()
     report({"valid": True, "path": str(path), "identities": s["identities"], "detections": s["detections"]},
-           as_json, [f"{path}: valid ({s['identities']} identities, {s['detections']} detections)"])
+           as_json, [f"{printable(path)}: valid ({s['identities']} identities, {s['detections']} detections)"])
 
 
 @kr_dict.command()

@@ -14,6 +14,7 @@ from keyregion.calibration import levelled_rows
 from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.errors import InputError
+from keyregion.fileio import atomic_files, check_new
 from keyregion.filtering import FilterConfig
 from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
@@ -88,8 +89,8 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
            prob_threshold, level_from_overlaps, chain_frames, init_latlon, coast_s, mavlink_url, mavlink_profile,
            realtime, detector, detections_path, backbone_weights, overwrite, quiet, as_json) -> None:
     output = output or Path(f"{Path(flight_path).name}_track.csv")
-    if output.exists() and not overwrite:
-        raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
+    outputs = output_set(output)
+    check_new(outputs.values(), overwrite)
     flight = Flight.open(flight_path)
     if level_from_overlaps:
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
@@ -124,12 +125,15 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
         points = with_errors(points, truth)
         if not {row.frame for row in truth} & {p.frame for p in points}:  # a track without any position is a result
             raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
-    paths = {"track": write_track_csv(output, points), "geojson": write_geojson(output.with_suffix(".geojson"), points),
-             "gpx": write_gpx(output.with_suffix(".gpx"), points)}
     identities = dictionary.centers_latlon() if dictionary is not None else None
-    paths["png"] = plot_track(output.with_suffix(".png"), points, truth, ref_map, identities)
-    if truth is not None:
-        paths["errors_png"] = plot_errors(output.with_name(output.stem + "_errors.png"), points)
+    with atomic_files(list(outputs.values()), overwrite) as stage:
+        write_track_csv(stage(outputs["track"]), points)
+        write_geojson(stage(outputs["geojson"]), points)
+        write_gpx(stage(outputs["gpx"]), points)
+        plot_track(stage(outputs["png"]), points, truth, ref_map, identities)
+        if truth is not None:
+            plot_errors(stage(outputs["errors_png"]), points)
+    paths = {k: v for k, v in outputs.items() if k != "errors_png" or truth is not None}
     summary = {**track_summary(points), "mode": mode, "seconds": round(seconds, 2),
                "fps": round(len(points) / seconds, 3) if seconds else 0.0,
                "stage_seconds": stage_seconds(results), **{k: str(v) for k, v in paths.items()},
@@ -140,6 +144,13 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
         lines.append(f"error against truth: mean {summary['mean_error_m']:.2f} m, median "
                      f"{summary['median_error_m']:.2f} m, max {summary['max_error_m']:.2f} m")
     report(summary, as_json, lines)
+
+
+def output_set(track: Path) -> dict[str, Path]:
+    """The files kr-locate writes, by summary key: one output set (they replace the old ones
+    together, and an old `_errors.png` goes when this run has no truth), the track CSV first."""
+    return {"track": track, "geojson": track.with_suffix(".geojson"), "gpx": track.with_suffix(".gpx"),
+            "png": track.with_suffix(".png"), "errors_png": track.with_name(track.stem + "_errors.png")}
 
 
 main = entry_point(locate, "kr-locate")

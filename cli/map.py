@@ -11,6 +11,7 @@ from keyregion.calibration import Calibration, CalibrationConfig
 from keyregion.detection import detection_source
 from keyregion.dictionary import IdentityDictionary
 from keyregion.encoders import BACKBONES, DEFAULT_BACKBONE, OmniModeler
+from keyregion.fileio import atomic_files, check_new
 from keyregion.flight import Flight
 from keyregion.geo import ReferenceMap
 from keyregion.georeference import GEOREF_METHODS, flight_georeferencer
@@ -62,8 +63,8 @@ _defaults = MappingConfig()
 def map_command(flight_path, output, map_path, georef, self_calibrate, index_path, iou_threshold, min_detections,
                 min_support, views_per_identity, detector, detections_path, backbone, backbone_weights, encoder_from,
                 seed, png, overwrite, quiet, as_json) -> None:
-    if output.exists() and not overwrite:
-        raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
+    png = png or output.with_name(output.stem + "_identities.png")
+    check_new([output, png], overwrite)
     flight = Flight.open(flight_path)
     ref_map = ReferenceMap.open(map_path) if map_path else None
     config = MappingConfig(iou_threshold=iou_threshold, min_detections=min_detections, min_support=min_support,
@@ -83,9 +84,9 @@ def map_command(flight_path, output, map_path, georef, self_calibrate, index_pat
     georef = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet, calibrate=calibrate)
     calibration_s = time.perf_counter() - start if calibrate is not None else 0.0
     result = map_flight(flight, georef, source, config, encoder, progress=not quiet)
-    result.dictionary.save(output, overwrite=overwrite)
-    png = png or output.with_name(output.stem + "_identities.png")
-    draw_identities(png, result.dictionary, ref_map)
+    with atomic_files([output, png], overwrite) as stage:  # the two replace the old ones together
+        result.dictionary.save(stage(output))
+        draw_identities(stage(png), result.dictionary, ref_map)
     summary = {**result.summary(), "output": str(output), "png": str(png), "bytes": output.stat().st_size}
     lines = []
     if calibrate is not None:

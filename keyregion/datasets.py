@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .fileio import atomic_folder, atomic_path
+from .progress import bar as progress_bar
 
 FORMAT = "keyregion-datasets"
 VERSION = 1
@@ -197,8 +198,8 @@ def fetch(dataset: DataSet, dest: Path, mirror: Path | None = None, force: bool 
     check_fetchable(dataset, mirror)
     chosen = dataset.files if mirror is not None else dataset.network_files()
     with atomic_folder(folder, overwrite=True) as tmp, \
-            tqdm(total=sum(f.size for f in chosen), desc=dataset.name, unit="B", unit_scale=True,
-                 disable=not progress) as bar:
+            progress_bar(total=sum(f.size for f in chosen), desc=dataset.name, unit="B", unit_scale=True,
+                         disable=not progress) as bar:
         for f in chosen:
             target = tmp / f.path
             target.parent.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ from .errors import InputError
 from .fileio import atomic_open
 from .formats import ENCODER_FORMAT, ENCODER_VERSION
 from .geo import LocalFrame
+from .text import loads_json
 
 FORMAT = "keyregion-identity-dictionary"
 VERSION = 1
@@ -344,6 +345,19 @@ def schema() -> dict:
 
 
 @lru_cache(maxsize=1)
+def _params_validator() -> Draft202012Validator:
+    return Draft202012Validator(schema()["$defs"]["encoder_params"])
+
+
+def check_encoder_params(params: Any, where: str = "encoder.params") -> None:
+    """The Omni-Modeler's parameters against the schema: what `validate` checks of a file and what
+    the encoder checks of itself (`OmniModeler._check`, `from_state`), so the two always agree."""
+    errors = list(_params_validator().iter_errors(params))
+    if errors:
+        raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path)), [where]))
+
+
+@lru_cache(maxsize=1)
 def _validator() -> Draft202012Validator:
     """The schema with descriptor items left to numpy (`_check_descriptor`): jsonschema takes ~3 ms per 800 numbers."""
     fast = copy.deepcopy(schema())
@@ -395,6 +409,7 @@ def _check_semantics(doc: dict) -> None:
         raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
     if encoder["version"] != ENCODER_VERSION:
         raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSION}")
+    _check_encoder_layers(encoder)
     identities = doc["identities"]
     if not identities:
         return
@@ -434,6 +449,41 @@ def _check_semantics(doc: dict) -> None:
                 _check_descriptor(f"{at}.descriptor", det["descriptor"], dim)
 
 
+def _check_encoder_layers(encoder: dict) -> None:
+    """What the encoder needs to run: the same layers in params, backbone taps and fitted models, and
+    each model's matrices shaped to chain (mean C, unmixing letters × C, words n × letters)."""
+    models = encoder["layers"]
+    named_in = {"params.layers": encoder["params"].get("layers"), "backbone.taps": encoder["backbone"].get("taps")}
+    for key, named in named_in.items():
+        if named is not None and set(named) != set(models):
+            raise DictionaryError(f"encoder.{key}: {', '.join(named)} but encoder.layers has {', '.join(models)}")
+    taps = encoder["backbone"].get("taps") or {}
+    for name, model in models.items():
+        where = f"encoder.layers.{name}"
+        mean = _matrix(f"{where}.mean", model["mean"], 1)
+        unmixing = _matrix(f"{where}.unmixing", model["unmixing"], 2)
+        words = _matrix(f"{where}.words", model["words"], 2)
+        channels = taps[name]["channels"] if name in taps else len(mean)
+        if len(mean) != channels or unmixing.shape[1] != channels:
+            raise DictionaryError(f"{where}: mean of {len(mean)} and unmixing of {unmixing.shape[1]} channels, "
+                                  f"expected {channels}")
+        if words.shape[1] != unmixing.shape[0]:
+            raise DictionaryError(f"{where}.words: rows of {words.shape[1]} letters, but unmixing makes "
+                                  f"{unmixing.shape[0]}")
+
+
+def _matrix(where: str, value: Any, ndim: int) -> np.ndarray:
+    """A list (ndim 1) or list of equal rows (ndim 2) of finite numbers, as an array."""
+    try:
+        array = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.ndim != ndim or not array.size or not np.isfinite(array).all():
+        kind = "a list" if ndim == 1 else "a list of equal-length rows"
+        raise DictionaryError(f"{where}: expected {kind} of finite numbers")
+    return array
+
+
 def _check_quad(where: str, quad: np.ndarray, centre: np.ndarray) -> None:
     sides = np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)
     if sides.min() < MIN_SIDE_M:
@@ -462,7 +512,8 @@ def _check_descriptor(where: str, values: list, dim: int) -> None:
     if not finite.all():
         k = int(np.argmin(finite))
         raise DictionaryError(f"{where}[{k}]: {values[k]} is not a finite number")
-    norm = float(np.linalg.norm(x))
+    with np.errstate(over="ignore"):   # a huge number: norm inf, refused below, with no numpy warning on stderr
+        norm = float(np.linalg.norm(x))
     if abs(norm - 1.0) > NORM_TOLERANCE:
         raise DictionaryError(f"{where}: norm {norm:.4g}, expected 1 (descriptors are L2-normalised)")
 
@@ -471,15 +522,17 @@ _TYPES = {"null": "null", "boolean": "a boolean", "integer": "an integer", "numb
           "array": "a list", "object": "an object"}
 
 
-def _schema_problem(error: ValidationError) -> str:
-    """One readable line for a schema error (jsonschema's own messages quote whole values)."""
-    where, kind, limit, value = _where(error.absolute_path), error.validator, error.validator_value, error.instance
+def _schema_problem(error: ValidationError, root: list = ()) -> str:
+    """One readable line for a schema error (jsonschema's own messages quote whole values); `root`:
+    where the validated value sits in the document."""
+    where, kind, limit, value = (_where([*root, *error.absolute_path]), error.validator, error.validator_value,
+                                 error.instance)
     if error.context:   # oneOf: the types it allows, or what the alternative that got furthest wanted
         deeper = [e for e in error.context if e.validator != "type" or len(e.absolute_path) > len(error.absolute_path)]
         if not deeper:
             allowed = " or ".join(_TYPES[e.validator_value] for e in error.context)
             return f"{where}: {_describe(value)}, expected {allowed}"
-        return _schema_problem(min(deeper, key=lambda e: -len(e.absolute_path)))
+        return _schema_problem(min(deeper, key=lambda e: -len(e.absolute_path)), root)
     if kind == "required":
         missing = next(k for k in limit if k not in value)
         return f"missing key {missing!r}" if where == "(top level)" else f"{where}: missing key {missing!r}"
@@ -499,6 +552,10 @@ def _schema_problem(error: ValidationError) -> str:
         return f"{where}: {len(value)} items, expected {need}"
     if kind == "minProperties":
         return f"{where}: empty, expected at least {limit} key(s)"
+    if kind == "additionalProperties":
+        unknown = sorted(set(value) - set(error.schema.get("properties", {})))
+        return (f"{where}: unknown key {unknown[0][:40]!r} (this keyregion has no such parameter: a file from "
+                "another version, or edited?)")
     if kind == "minLength":
         return f"{where}: empty string"
     if kind == "pattern":
@@ -548,7 +605,7 @@ def _parse(data: bytes) -> Any:
     except UnicodeDecodeError:
         raise DictionaryError("is not a UTF-8 JSON text file (binary data?)") from None
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return loads_json(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
         if exc.pos >= len(text.rstrip()) - 1:
             raise DictionaryError(f"ends early at line {exc.lineno} column {exc.colno}: truncated (an "

@@ -8,7 +8,7 @@ one operating score threshold, the one a pipeline actually runs at.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -89,17 +89,20 @@ def _all_point_ap(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(np.sum((r[1:] - r[:-1]) * p[1:]))
 
 
-def yolo_boxes(label_path: str | Path, width: int, height: int) -> list[list[float]]:
-    """Pixel boxes from a YOLO label file (`class cx cy w h`, normalised to the image size)."""
+def yolo_boxes(label_path: str | Path, width: int, height: int,
+               classes: Collection[int] | None = None) -> list[list[float]]:
+    """Pixel boxes from a YOLO label file (`class cx cy w h`, normalised to the image size), of `classes` only if given."""
     boxes = []
     for line_no, line in enumerate(Path(label_path).read_text().splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
         try:
-            _, cx, cy, w, h = (float(v) for v in parts[:5])
+            label, cx, cy, w, h = (float(v) for v in parts[:5])
         except ValueError:
             raise InputError(f"{label_path}:{line_no}: expected 'class cx cy w h', got {line!r}") from None
+        if classes is not None and int(label) not in classes:
+            continue
         boxes.append([(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height])
     return boxes
 

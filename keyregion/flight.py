@@ -9,16 +9,23 @@ FLIGHT/labels.json    per frame, the cars in view as detection ground truth   (s
 ```
 Telemetry is what the drone logged (lat/lon may be empty on a GPS-denied flight); truth is
 what really happened and must never reach an estimate.
+
+A flight is checked whole when it is opened, before any work: flight.json (camera, fps > 0),
+every row (`row_problem`: |lat| ≤ 90, |lon| ≤ 180, alt_m > 0 where logged; frames unique, time
+strictly increasing) and every frame's JPEG header (its size is the camera's, it is not cut
+short). A bad flight is refused (FlightError naming file and line), never partly used.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -26,6 +33,7 @@ import numpy as np
 from .camera import Intrinsics
 from .errors import InputError
 from .fileio import read_csv_rows
+from .text import loads_json
 
 TELEMETRY_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "roll_deg", "pitch_deg")
 TRUTH_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg")
@@ -91,12 +99,21 @@ class Flight:
             fps = float(meta["fps"])
         except (KeyError, TypeError, ValueError) as exc:
             raise FlightError(f"{meta_path}: bad or missing 'camera'/'fps' ({exc}); see the flight folder format in the README") from None
-        telemetry = tuple(_read_rows(root / "telemetry.csv", TelemetryRow, TELEMETRY_COLUMNS[:2]))
+        if not (math.isfinite(fps) and fps > 0):
+            raise FlightError(f"{meta_path}: fps {fps} must be a frame rate > 0")
+        telemetry_path = root / "telemetry.csv"
+        telemetry = tuple(_read_rows(telemetry_path, TelemetryRow, TELEMETRY_COLUMNS[:2]))
+        if not telemetry:
+            raise FlightError(f"{telemetry_path}: no rows, so the flight has no frames; a flight needs at least one")
         for row in telemetry:
-            if not (root / "frames" / frame_name(row.frame)).is_file():
-                raise FlightError(f"{root / 'frames' / frame_name(row.frame)}: frame listed in telemetry.csv is missing")
+            _check_frame(root / "frames" / frame_name(row.frame), camera)
         extra = {k: v for k, v in meta.items() if k not in ("camera", "fps", "source", "notes")}
         return cls(root, camera, fps, str(meta.get("source", "")), str(meta.get("notes", "")), telemetry, extra)
+
+    @property
+    def name(self) -> str:
+        """The flight folder's own name: what a dictionary records of it (never the path on this machine)."""
+        return self.root.resolve().name
 
     @property
     def frames(self) -> list[int]:
@@ -111,8 +128,14 @@ class Flight:
         return self.root / "frames" / frame_name(frame)
 
     def read_frame(self, frame: int) -> np.ndarray:
-        """The frame as RGB uint8."""
-        return read_image(self.frame_path(frame))
+        """The frame as RGB uint8, refused unless it is the camera's size (an EXIF rotation, a file
+        replaced after `open`)."""
+        path = self.frame_path(frame)
+        image = read_image(path)
+        if image.shape[:2] != (self.camera.height, self.camera.width):
+            raise FlightError(f"{path}: decodes to {image.shape[1]}×{image.shape[0]} px, but flight.json's camera is "
+                              f"{self.camera.width}×{self.camera.height}; re-import the flight")
+        return image
 
     def truth(self) -> list[TruthRow] | None:
         path = self.root / "truth.csv"
@@ -129,18 +152,56 @@ def read_truth(path: str | Path) -> list[TruthRow]:
 
 def _read_json(path: Path) -> dict:
     try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = loads_json(path.read_text())
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise FlightError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise FlightError(f"{path}: expected a JSON object")
     return data
 
 
+def row_problem(row: TelemetryRow | TruthRow) -> str | None:
+    """What makes one row physically impossible (None if nothing): the rules of every flight's rows."""
+    if row.frame < 0:
+        return f"frame {row.frame} is negative"
+    if (row.lat is None) != (row.lon is None):
+        return "lat and lon: give both or neither"
+    if row.lat is not None and not -90.0 <= row.lat <= 90.0:
+        return f"lat {row.lat} is out of range [-90, 90]"
+    if row.lon is not None and not -180.0 <= row.lon <= 180.0:
+        return f"lon {row.lon} is out of range [-180, 180]"
+    if row.alt_m is not None and row.alt_m <= 0:
+        return f"alt_m {row.alt_m} is not a height above ground (> 0); leave it empty where it is unknown"
+    return None
+
+
+def checked_rows(rows: Iterable[tuple[str, TelemetryRow | TruthRow]]) -> Iterator[TelemetryRow | TruthRow]:
+    """(where, row) pairs → the rows, each checked (`row_problem`), frames unique and time strictly
+    increasing; a FlightError names `where` (file and line) of the first bad one."""
+    frames: set[int] = set()
+    before: float | None = None
+    for where, row in rows:
+        problem = row_problem(row)
+        if problem is None and row.frame in frames:
+            problem = f"frame {row.frame} is listed twice"
+        if problem is None and before is not None and row.time_s <= before:
+            problem = (f"time_s {row.time_s} does not increase (the row before has {before}); frames must be "
+                       "in time order with distinct times")
+        if problem is not None:
+            raise FlightError(f"{where}: {problem}")
+        frames.add(row.frame)
+        before = row.time_s
+        yield row
+
+
 def _read_rows(path: Path, record: type, required: Sequence[str]) -> Iterator:
-    """Parse a CSV into records, naming the file and line of the first bad value."""
+    """Parse a CSV into checked records (`checked_rows`), naming the file and line of the first bad value."""
     if not path.is_file():
         raise FlightError(f"{path}: missing; a flight folder needs it (see the README's flight folder format)")
+    return checked_rows(_parsed_rows(path, record, required))
+
+
+def _parsed_rows(path: Path, record: type, required: Sequence[str]) -> Iterator[tuple[str, TelemetryRow | TruthRow]]:
     names = [f.name for f in fields(record)]
     # encoding None, the locale's: the one write_rows writes these files in
     for line, raw in read_csv_rows(path, required, names, error=FlightError, encoding=None):
@@ -158,7 +219,7 @@ def _read_rows(path: Path, record: type, required: Sequence[str]) -> Iterator:
                 raise FlightError(f"{path}:{line}: '{name}' is not a number: {text!r}") from None
             if name != "frame" and not math.isfinite(values[name]):
                 raise FlightError(f"{path}:{line}: '{name}' is not finite: {text!r}")
-        yield record(**values)
+        yield f"{path}:{line}", record(**values)
 
 
 def _format(value: float | int | None, column: str) -> str:
@@ -212,8 +273,83 @@ def image_sources(path: str | Path) -> list[Path]:
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """Any image file as RGB uint8."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """Any image file as RGB uint8. A JPEG cut short is refused before it is decoded: libjpeg would
+    fill the rest grey and say so only on stderr."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
+    if data[:2] == _SOI:
+        problem = jpeg_problem(io.BytesIO(data))
+        if problem:
+            raise InputError(f"{path}: {problem}")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None:
-        raise InputError(f"{path}: cannot be read as an image")
+        raise InputError(f"{path}: cannot be read as an image" + ("" if data else " (an empty file)"))
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+_SOI, _EOI, _SOS = b"\xff\xd8", b"\xff\xd9", 0xDA
+_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # frame headers (DHT, JPG and DAC share the range)
+_STANDALONE = {0x01, *range(0xD0, 0xD8)}              # markers without a length
+
+
+def jpeg_problem(fh: BinaryIO, size: tuple[int, int] | None = None) -> str | None:
+    """Why this JPEG cannot be a frame (None if it can): not a JPEG, header or scan cut short (no
+    end-of-image marker after the scan), or a width × height other than `size`. Reads the header
+    and the last bytes only, so a whole flight is checked in a blink."""
+    try:
+        width, height, scan = _jpeg_header(fh)
+    except ValueError as exc:
+        return str(exc)
+    if size is not None and (width, height) != size:
+        return f"is {width}×{height} px, but flight.json's camera is {size[0]}×{size[1]}; re-import the flight"
+    end = fh.seek(0, io.SEEK_END)
+    fh.seek(max(scan, end - 64))
+    if _EOI not in fh.read():   # whatever a camera appends after the image (rare) makes the tail longer
+        fh.seek(scan)
+        if _EOI not in fh.read():
+            return "truncated JPEG (it ends before its end-of-image marker: an interrupted copy?)"
+    return None
+
+
+def _jpeg_header(fh: BinaryIO) -> tuple[int, int, int]:
+    """(width, height, offset of the first scan) from the JPEG markers before the image data."""
+    if fh.read(2) != _SOI:
+        raise ValueError("not a JPEG (no start-of-image marker)")
+    size = None
+    while True:
+        if fh.read(1) != b"\xff":
+            raise ValueError("truncated or corrupt JPEG header")
+        marker = fh.read(1)
+        while marker == b"\xff":   # fill bytes
+            marker = fh.read(1)
+        if not marker:
+            raise ValueError("truncated JPEG header")
+        if marker[0] in _STANDALONE:
+            continue
+        length = int.from_bytes(fh.read(2).ljust(2, b"\0"), "big")
+        if marker[0] == _SOS:
+            if size is None:
+                raise ValueError("corrupt JPEG: a scan before the frame header")
+            return (*size, fh.tell())
+        if length < (7 if marker[0] in _SOF else 2):
+            raise ValueError("corrupt JPEG header")
+        if marker[0] in _SOF:
+            head = fh.read(5)   # precision, height, width
+            size = (int.from_bytes(head[3:5], "big"), int.from_bytes(head[1:3], "big"))
+            length -= 5
+        fh.seek(length - 2, io.SEEK_CUR)   # past the end of a cut file: the next read finds nothing
+
+
+def _check_frame(path: Path, camera: Intrinsics) -> None:
+    """A frame the flight lists: there, a JPEG, the camera's size and whole."""
+    try:
+        with path.open("rb") as fh:
+            problem = jpeg_problem(fh, (camera.width, camera.height))
+    except FileNotFoundError:
+        problem = "frame listed in telemetry.csv is missing"
+    except OSError as exc:
+        problem = f"cannot be read ({exc.strerror})"
+    if problem:
+        raise FlightError(f"{path}: {problem}")

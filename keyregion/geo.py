@@ -8,7 +8,6 @@ rasterio affine transforms, so GeoTIFFs need no half-pixel shifts.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from rasterio.windows import Window
 
 from .errors import InputError
 from .fileio import atomic_path
+from .text import loads_json
 
 FloatOrArray = float | np.ndarray
 Pair = tuple[FloatOrArray, FloatOrArray]
@@ -294,9 +294,11 @@ class ReferenceMap:
                     raise MapError(
                         f"{path}: expected 8-bit imagery, got {src.dtypes[0]}; rescale to Byte"
                     )
+                # the last block is written last: a cut file fails here, not hours into a flight
+                src.read(1, window=Window(src.width - 1, src.height - 1, 1, 1))
                 return cls(src.width, src.height, src.transform, src.crs.to_wkt(), path=path)
         except RasterioIOError as exc:
-            raise MapError(f"{path}: cannot read GeoTIFF ({exc})") from exc
+            raise MapError(f"{path}: {_rasterio_problem(exc)}") from None
 
     @classmethod
     def _open_anchored(cls, path: Path) -> ReferenceMap:
@@ -311,10 +313,11 @@ class ReferenceMap:
                 "center_lat, center_lon, zoom, grid, tile_size (or use a GeoTIFF)"
             )
         try:
-            anchor = MercatorAnchor.from_json(json.loads(anchor_path.read_text()))
+            anchor = MercatorAnchor.from_json(loads_json(anchor_path.read_text()))
         except ValueError as exc:
-            raise MapError(f"{anchor_path}: invalid anchor for {path.name}: {exc}") from exc
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            raise MapError(f"{anchor_path}: invalid anchor for {path.name}: {exc}") from None
+        data = np.fromfile(path, np.uint8)
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None  # a cut file: None, no libjpeg warning
         if bgr is None:
             raise MapError(f"{path}: cannot decode image")
         height, width = bgr.shape[:2]
@@ -394,10 +397,21 @@ class ReferenceMap:
             return self._image[r0:r1, c0:c1].copy()
         if c1 <= c0 or r1 <= r0:
             return np.zeros((max(r1 - r0, 0), max(c1 - c0, 0), 3), np.uint8)
-        with rasterio.open(self.path) as src:
-            bands = [1, 2, 3] if src.count >= 3 else [1]
-            data = np.moveaxis(src.read(bands, window=Window(c0, r0, c1 - c0, r1 - r0)), 0, -1)
+        try:
+            with rasterio.open(self.path) as src:
+                bands = [1, 2, 3] if src.count >= 3 else [1]
+                data = np.moveaxis(src.read(bands, window=Window(c0, r0, c1 - c0, r1 - r0)), 0, -1)
+        except RasterioIOError as exc:
+            raise MapError(f"{self.path}: {_rasterio_problem(exc)}") from None
         return np.ascontiguousarray(np.repeat(data, 3 // data.shape[2], axis=2))
+
+
+def _rasterio_problem(exc: RasterioIOError) -> str:
+    """GDAL's reason in a line; a failed pixel read says only 'Read failed', so say what that means."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if text.startswith("Read failed"):
+        return "cannot read its pixels: the GeoTIFF is truncated or corrupt; copy or export it again"
+    return f"cannot read GeoTIFF ({text})"
 
 
 def write_geotiff(

@@ -20,12 +20,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyproj
-from tqdm import tqdm
 
 from .errors import InputError
 from .fileio import atomic_path
 from .geo import ReferenceMap
 from .matchers import MATCHERS, Features, Matcher, make_matcher, radius_nms
+from .progress import bar as progress_bar
 
 INDEX_FORMAT = "keyregion-map-index"
 INDEX_VERSION = 1
@@ -154,7 +154,7 @@ class MapIndex:
             nx = _tile_count(ref_map.width, tile, stride)
             ny = _tile_count(ref_map.height, tile, stride)
             jobs += [(level, i, j, nx, ny, tile, stride) for j in range(ny) for i in range(nx)]
-        for level, i, j, nx, ny, tile, stride in tqdm(jobs, desc="index", unit="tile", disable=not progress):
+        for level, i, j, nx, ny, tile, stride in progress_bar(jobs, desc="index", unit="tile", disable=not progress):
             f = 2.0**level
             u0, v0 = i * stride, j * stride
             image = ref_map.read_window(u0, v0, u0 + tile, v0 + tile)

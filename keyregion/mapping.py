@@ -20,7 +20,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from .camera import Intrinsics, apply_homography
 from .association import GroundDetection, GroundIdentity, associate
@@ -30,6 +29,7 @@ from .encoders import Crop, OmniModeler
 from .errors import InputError
 from .flight import Flight, frame_name
 from .georeference import FrameGeoref, Georeferencer, project_box
+from .progress import bar as progress_bar
 
 DetectionSource = Callable[[str, "np.ndarray | None"], list[Detection]]
 
@@ -62,6 +62,8 @@ class MappingConfig:
             raise InputError(f"--iou-threshold {self.iou_threshold} must be in (0, 1]")
         if self.min_detections < 1 or self.views_per_identity < 1:
             raise InputError("--min-detections and --views-per-identity must be at least 1")
+        if not 0.0 <= self.min_support <= 1.0:
+            raise InputError(f"--min-support {self.min_support} must be in [0, 1] (a share of the frames)")
 
 
 @dataclass
@@ -115,7 +117,7 @@ def ground_detections(flight: Flight, georeferencer: Georeferencer, detections: 
     needs_image = georeferencer.method == "keypoints" or getattr(detections, "needs_image", True)
     georefs: list[FrameGeoref] = []
     found: list[GroundDetection] = []
-    bar = tqdm(flight.telemetry, desc="kr-map", unit="frame", disable=not progress)
+    bar = progress_bar(flight.telemetry, desc="kr-map", unit="frame", disable=not progress)
     for row in bar:
         image = flight.read_frame(row.frame) if needs_image else None
         start = time.perf_counter()
@@ -176,6 +178,9 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
     start = time.perf_counter()
     identities = supported(associate(found, config.iou_threshold), georefs, flight.camera, config)
     seconds["associate"] = time.perf_counter() - start
+    if not identities:
+        raise InputError(f"{flight.root}: no identity of the {len(found)} detections is seen often enough "
+                         f"(--min-detections {config.min_detections}, --min-support {config.min_support}): lower them")
 
     encoder = encoder if encoder is not None else OmniModeler(**config.encoder)
     views = sorted(v for ident in identities for v in spread_views(ident.members, config.views_per_identity))
@@ -201,7 +206,7 @@ def _crops(flight: Flight, found: list[GroundDetection], views: list[int], encod
     for v in views:
         by_frame.setdefault(found[v].frame, []).append(v)
     crops = {}
-    for frame, members in tqdm(by_frame.items(), desc="crops", unit="frame", disable=not progress):
+    for frame, members in progress_bar(by_frame.items(), desc="crops", unit="frame", disable=not progress):
         image = flight.read_frame(frame)
         for v in members:
             crops[v] = encoder.prepare(image, found[v].bbox_xyxy, found[v].gsd_m)
@@ -223,9 +228,9 @@ def _dictionary(flight: Flight, georeferencer: Georeferencer, detections, config
     ref_map = georeferencer.ref_map
     alts = [row.alt_m for row in flight.telemetry if row.alt_m]
     source = {
-        "flight": str(flight.root), "frames": len(georefs), "registered_frames": sum(g.ok for g in georefs),
+        "flight": flight.name, "frames": len(georefs), "registered_frames": sum(g.ok for g in georefs),
         "georef": georeferencer.method,
-        "map": None if ref_map is None else {"path": str(ref_map.path) if ref_map.path else None,
+        "map": None if ref_map is None else {"path": ref_map.path.name if ref_map.path else None,
                                              "crs": ref_map.crs.to_string(),
                                              "anchor": ref_map.anchor.to_json() if ref_map.anchor else None},
         "origin": {"lat": frame.lat0, "lon": frame.lon0},

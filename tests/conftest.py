@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,14 @@ from keyregion.sim.world import WorldConfig, load_world, make_world, write_world
 SMALL_WORLD = WorldConfig(seed=3, size_m=200.0, gsd_m=0.1, map_gsd_m=0.3)
 SMALL_FLIGHT = FlightConfig(path="lawnmower", altitude_m=25.0, width=192, height=108, fps=1.0, speed_mps=12.0,
                             area_m=100.0, seed=4)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_cache(tmp_path_factory) -> Path:
+    """A cache of the session's own (ONNX exports of the encoders), never the user's ~/.cache."""
+    folder = tmp_path_factory.mktemp("cache")
+    os.environ["XDG_CACHE_HOME"] = str(folder)
+    return folder
 
 
 @pytest.fixture(scope="session")

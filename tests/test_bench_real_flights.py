@@ -6,6 +6,7 @@ counted, the table rows, the import width, one split's protocol with the command
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,14 +77,16 @@ def test_rows_per_split_then_every_localized_frame_pooled():
     a = _run(Split((2, 3), 1), [_point(0, "lock", 3.0), _point(1, "lock", 30.0)])
     b = _run(Split((1, 3), 2), [_point(5, "nofix"), _point(6, "lock", 1.0)], identities=50)
     rows = table_rows([a, b])
-    assert rows[0][:6] == ["2 + 3", "1", "12 / 2", 40, 1.0, "1 / 2"] and rows[0][6] == 0.5
-    assert rows[1][:6] == ["1 + 3", "2", "12 / 2", 50, 0.5, "0 / 1"]
-    assert rows[2][:6] == ["all splits", "1, 2", "— / 4", None, 0.75, "1 / 3"] and rows[2][7] == 3.0
+    assert rows[0][:7] == ["2 + 3", "1", 1, "12 / 2", 40, 1.0, "1 / 2"] and rows[0][7] == 0.5
+    assert rows[1][:7] == ["1 + 3", "2", 1, "12 / 2", 50, 0.5, "0 / 1"]
+    assert rows[2][:7] == ["all splits", "1, 2", 1, "— / 4", None, 0.75, "1 / 3"] and rows[2][8] == 3.0
     assert len(table_rows([a])) == 1  # one split: no pooled row
+    chained = replace(a, chain_frames=3)
+    assert [r[:3] for r in table_rows([a, chained])] == [["2 + 3", "1", 1], ["2 + 3", "1", 3]]  # pooled per chain only
     table = localization_table("x_localization", "Real flight: x", "kr-eval real OUT --only x", [a, b], ["a note"])
     md = "\n".join(table.markdown("test machine"))
     assert "Command: `kr-eval real OUT --only x`. Machine: test machine." in md
-    assert "| all splits | 1, 2 | — / 4 | — | 75% | 1 / 3 | 33% | 3.0 |" in md
+    assert "| all splits | 1, 2 | 1 | — / 4 | — | 75% | 1 / 3 | 33% | 3.0 |" in md
     assert ("Line 1 photo by photo (status, matches/inliers, error): DJI_0000 lock 9/5 3.0 m; "
             "DJI_0001 lock 9/5 30.0 m.") in md
     assert "Warned: sparse dictionary" in md and "a note" in md
@@ -145,10 +148,12 @@ def test_a_split_maps_its_lines_and_locates_the_other_with_its_gps_blanked(tmp_p
         return {"warnings": ["sparse"]}
 
     monkeypatch.setattr(flights, "kr", fake_kr)
-    run = flights.run_split(flight, lines, Split((1, 3), 2), tmp_path / "work")
-    kr_map, kr_locate = asked
+    run, chained = flights.run_split(flight, lines, Split((1, 3), 2), tmp_path / "work")
+    kr_map, kr_locate, kr_chained = asked
     assert kr_map[:4] == ("kr-map", str(tmp_path / "work" / "map13_loc2_map"), "--georef", "telemetry")
     assert {"--k", "1", "--level-from-overlaps", "--truth"} <= set(kr_locate)
+    assert kr_locate[kr_locate.index("--chain-frames") + 1] == "1" and kr_chained[kr_chained.index("--chain-frames") + 1] == "3"
+    assert (run.chain_frames, chained.chain_frames) == (1, 3) and chained.track != run.track
     assert Flight.open(kr_map[1]).frames == [0, 1, 2, 3]
     located = Flight.open(kr_locate[1])
     assert located.frames == [4, 5] and all(r.lat is None and r.lon is None for r in located.telemetry)

@@ -105,7 +105,7 @@ def test_the_real_check_list_skips_a_check_whose_folder_is_missing(tmp_path):
 
 def test_the_real_checks_are_named_once_each():
     names = [c.name for c in real.CHECKS]
-    assert names == ["cats-vehicles", "uas-columbus", "ilkeston", "brighton-beach", "uav-satellite-pairs"]
+    assert names == ["cats-vehicles", "aerial-cars", "uas-columbus", "ilkeston", "brighton-beach", "uav-satellite-pairs"]
     assert len({c.folder for c in real.CHECKS}) == len(names)
 
 

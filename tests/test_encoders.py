@@ -269,3 +269,26 @@ def test_kr_map_offers_every_backbone():
     from keyregion.cli.map import map_command
     result = CliRunner().invoke(map_command, ["FLIGHT", "-o", "x.json", "--backbone", "resnet50"])
     assert result.exit_code == 2 and all(name in result.output for name in BACKBONES)
+
+
+@pytest.mark.parametrize("name", list(BACKBONES))
+def test_onnx_runtime_gives_the_torch_descriptors(name, fitted_on, tiny_crops, monkeypatch):
+    model = fitted_on(name)
+    monkeypatch.setenv("KEYREGION_RUNTIME", "torch")
+    with_torch = model.transform(tiny_crops)
+    monkeypatch.setenv("KEYREGION_RUNTIME", "onnx")
+    with_onnx = model.transform(tiny_crops)
+    assert any(type(s).__name__ == "OnnxTaps" for s in model.network._sessions.values()), "ONNX Runtime was not used"
+    assert np.allclose(with_onnx, with_torch, atol=1e-5)
+
+
+def test_an_onnx_export_of_other_weights_is_replaced(tmp_path, monkeypatch):
+    from keyregion.encoders.runtime import cache_folder, export, onnx_taps
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    backbone, other = load_backbone("vgg11", seed=0), load_backbone("vgg11", seed=1)
+    onnx_taps(backbone, ("conv2",), 32, 64)
+    (path,) = cache_folder().glob("*.onnx")
+    export(other, ("conv2",), 32, 64, path)       # the file of seed 0 now holds seed 1's graph
+    taps = onnx_taps(backbone, ("conv2",), 32, 64)
+    assert taps.weights_sha256 == backbone.weights_sha256 != other.weights_sha256

@@ -35,3 +35,9 @@ def test_a_duplicate_box_is_a_false_positive_and_a_miss_lowers_recall():
 def test_yolo_labels_become_pixel_boxes(tmp_path):
     (tmp_path / "l.txt").write_text("0 0.5 0.25 0.1 0.2\n")
     assert yolo_boxes(tmp_path / "l.txt", 640, 640) == [pytest.approx([288, 96, 352, 224])]
+
+
+def test_yolo_boxes_keep_only_the_classes_asked_for(tmp_path):
+    (tmp_path / "l.txt").write_text("0 0.5 0.5 0.1 0.2\n2 0.25 0.25 0.1 0.1\n4 0.1 0.1 0.05 0.05\n")
+    assert len(yolo_boxes(tmp_path / "l.txt", 640, 640)) == 3
+    assert yolo_boxes(tmp_path / "l.txt", 640, 640, {0, 3}) == [pytest.approx([288, 256, 352, 384])]

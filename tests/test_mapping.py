@@ -145,14 +145,15 @@ def test_mapping_config_rejects_bad_values(kwargs):
 # -- a whole mapping flight --------------------------------------------------------------------
 
 
-def test_map_flight_writes_a_dictionary_that_validates(mapped):
+def test_map_flight_writes_a_dictionary_that_validates(mapped, mapping_flight):
     result, path = mapped
     validate(result.dictionary.to_json())
     loaded = IdentityDictionary.load(path)
     assert loaded.to_json() == result.dictionary.to_json()
     source = loaded.source
     assert source["georef"] == "telemetry" and source["map"] is None
-    assert source["frames"] == source["registered_frames"] == len(Flight.open(source["flight"]).telemetry)
+    assert source["flight"] == mapping_flight.name  # the folder's name, not a path of the mapping machine
+    assert source["frames"] == source["registered_frames"] == len(Flight.open(mapping_flight).telemetry)
     assert source["altitude_m"] == pytest.approx(MAPPING_FLIGHT.altitude_m, abs=2.0)
     assert loaded.detector["name"] == "file"
     assert loaded.association["iou_threshold"] == MappingConfig().iou_threshold

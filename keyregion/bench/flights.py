@@ -159,6 +159,7 @@ class LineRun:
     names: dict[int, str]  # frame → photo name
     track: Path
     warnings: list[str] = field(default_factory=list)
+    chain_frames: int = 1  # kr-locate --chain-frames
 
     @property
     def score(self) -> Score:
@@ -177,41 +178,52 @@ def import_flight(data: Path, out: Path, max_width: int) -> Flight:
     return Flight.open(out)
 
 
-def run_split(flight: Flight, lines: Mapping[int, Sequence[int]], split: Split, work: Path) -> LineRun:
+CHAINS = (1, 3)  # kr-locate on its own photos one by one, and with the matches of the last 3 chained
+
+
+def run_split(flight: Flight, lines: Mapping[int, Sequence[int]], split: Split, work: Path,
+              chains: Sequence[int] = CHAINS) -> list[LineRun]:
     """Map the split's lines with `kr-map --georef telemetry`, localize its target line with its
-    lat/lon blanked (`kr-locate --k 1 --level-from-overlaps`) and read back the scored track."""
+    lat/lon blanked (`kr-locate --k 1 --level-from-overlaps`, once per `--chain-frames` of `chains`)
+    and read back the scored tracks."""
     mapped = [f for line in split.mapped for f in lines[line]]
     target = list(lines[split.target])
     map_dir = sub_flight(flight, mapped, work / f"{split.tag}_map")
     loc_dir = sub_flight(flight, target, work / f"{split.tag}_loc", gps=False)
     truth = write_truth(flight, target, work / f"{split.tag}_truth.csv")
-    dictionary, track = work / f"{split.tag}.json", work / f"{split.tag}_track.csv"
+    dictionary = work / f"{split.tag}.json"
     m = kr("kr-map", str(map_dir), "--georef", "telemetry", "-o", str(dictionary), "--overwrite")
-    t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--k", "1", "--level-from-overlaps",
-           "--truth", str(truth), "-o", str(track), "--overwrite")
-    return LineRun(split, len(mapped), int(m["identities"]), read_track_csv(track), photo_names(flight), track,
-                   [*m.get("warnings", []), *t.get("warnings", [])])
+    runs = []
+    for chain in chains:
+        track = work / (f"{split.tag}_track.csv" if chain == 1 else f"{split.tag}_chain{chain}_track.csv")
+        t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--k", "1", "--level-from-overlaps",
+               "--chain-frames", str(chain), "--truth", str(truth), "-o", str(track), "--overwrite")
+        runs.append(LineRun(split, len(mapped), int(m["identities"]), read_track_csv(track), photo_names(flight),
+                            track, [*m.get("warnings", []), *t.get("warnings", [])], chain))
+    return runs
 
 
-COLUMNS = [Column("mapped lines"), Column("localized line"), Column("photos mapped / localized"),
+COLUMNS = [Column("mapped lines"), Column("localized line"), Column("frames chained"), Column("photos mapped / localized"),
            Column("identities"), Column("lock rate", ".0%"), Column(f"wrong locks (> {WRONG_LOCK_M:g} m) / locks"),
            Column("wrong-lock rate", ".0%"), Column("median error m", ".1f"), Column("mean error m", ".1f"),
            Column("p90 error m", ".1f")]
 
 
-def score_row(mapped: str, target: str, photos: str, identities: int | None, s: Score) -> list:
-    return [mapped, target, photos, identities, s.lock_rate, f"{s.wrong_locks} / {s.locked}", s.wrong_lock_rate,
+def score_row(mapped: str, target: str, chain: int, photos: str, identities: int | None, s: Score) -> list:
+    return [mapped, target, chain, photos, identities, s.lock_rate, f"{s.wrong_locks} / {s.locked}", s.wrong_lock_rate,
             s.median_m, s.mean_m, s.p90_m]
 
 
 def table_rows(runs: Sequence[LineRun]) -> list[list]:
-    """A row per split, then (with more than one) every localized frame pooled."""
-    rows = [score_row(" + ".join(map(str, r.split.mapped)), str(r.split.target),
+    """A row per split and chain length, then (with more than one split) every localized frame pooled per chain."""
+    rows = [score_row(" + ".join(map(str, r.split.mapped)), str(r.split.target), r.chain_frames,
                       f"{r.mapped_photos} / {len(r.points)}", r.identities, r.score) for r in runs]
-    if len(runs) > 1:
-        pooled = score_track([p for r in runs for p in r.points])
-        rows.append(score_row("all splits", ", ".join(str(r.split.target) for r in runs),
-                              f"— / {pooled.frames}", None, pooled))
+    for chain in dict.fromkeys(r.chain_frames for r in runs):
+        same = [r for r in runs if r.chain_frames == chain]
+        if len(same) > 1:
+            pooled = score_track([p for r in same for p in r.points])
+            rows.append(score_row("all splits", ", ".join(str(r.split.target) for r in same), chain,
+                                  f"— / {pooled.frames}", None, pooled))
     return rows
 
 
@@ -220,7 +232,8 @@ def per_photo(run: LineRun) -> str:
     def one(p: TrackPoint) -> str:
         error = "" if p.error_m is None else f" {p.error_m:.1f} m"
         return f"{Path(run.names.get(p.frame, str(p.frame))).stem} {p.status} {p.matches}/{p.inliers}{error}"
-    return (f"Line {run.split.target} photo by photo (status, matches/inliers, error): "
+    chained = f", {run.chain_frames} frames chained" if run.chain_frames > 1 else ""
+    return (f"Line {run.split.target}{chained} photo by photo (status, matches/inliers, error): "
             + "; ".join(one(p) for p in run.points) + ".")
 
 
@@ -235,7 +248,9 @@ PROTOCOL = ("Per split: `kr-map MAPLINES --georef telemetry -o dict.json` (self-
             "`kr-locate LOCLINE --dictionary dict.json --k 1 --level-from-overlaps --truth truth.csv` with LOCLINE's "
             "lat/lon blanked (height and heading kept; pitch/roll measured GPS-free from its own consecutive photos); "
             "truth = its EXIF GPS (consumer GNSS, a few metres). Lines are split in photo-name order where the "
-            "heading turns round (never by the capture clock). Errors are over the frames with a position (lock "
+            "heading turns round (never by the capture clock). Each line is localized photo by photo "
+            "(`--chain-frames 1`) and with the matches of its last 3 photos chained into one pose by their "
+            "photo-to-photo homographies (`--chain-frames 3`). Errors are over the frames with a position (lock "
             f"or coast), as kr-locate reports them; a wrong lock is a locked frame more than {WRONG_LOCK_M:g} m "
             "off, counted here and never hidden in a mean. `--k 1`: with ~2 sightings per identity, 3 of 5 "
             "neighbours never agree.")
@@ -284,7 +299,7 @@ def cross_line(name: str, title: str, flight: Flight, work: Path, notes: Sequenc
     """Every split of an imported photo flight run and scored: `targets` (default: every line of at least
     `MIN_LINE_PHOTOS` photos) each localized from all the other lines."""
     lines = flight_photo_lines(flight)
-    runs = [run_split(flight, lines, split, work) for split in cross_line_splits(lines, targets)]
+    runs = [run for split in cross_line_splits(lines, targets) for run in run_split(flight, lines, split, work)]
     c = flight.camera
     scale = f"Frames {c.width}×{c.height} px, {ground_m_per_px(flight):.3f} m/px at the median logged height."
     table = localization_table(f"{name.replace('-', '_')}_localization", f"Real flight: {name}, {title}",

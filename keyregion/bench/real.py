@@ -36,24 +36,51 @@ class Check:
     run: Callable[[Path, Path], Section]  # (its data folder, a work folder of its own) → section
 
 
-def cats_vehicles(data: Path, work: Path) -> Section:
-    """Detection precision/recall/AP50 of the built-in CarNet on real nadir crops (never trained on)."""
+def detection_rows(images: list[Path], labels: Callable[[Path], Path], classes: dict[str, set[int]]) -> list[list]:
+    """Per class set: images, vehicles, AP50, precision and recall of the built-in CarNet at its confidence."""
+    import cv2
+
     from ..detection import SliceConfig, make_detection_model
     from ..detection.sliced import detect_images
     from ..evaluation import detection_scores, yolo_boxes
 
     config = SliceConfig()
+    found = detect_images(make_detection_model("builtin"), images, config, progress=False)
+    sizes = {p.name: cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape[:2] for p in images}
+    rows = []
+    for name, keep in classes.items():
+        truth = {p.name: yolo_boxes(labels(p), sizes[p.name][1], sizes[p.name][0], keep) for p in images}
+        s = detection_scores(found, truth, score_threshold=config.confidence)
+        rows.append([name, s.images, s.true_positives + s.false_negatives, s.ap, s.precision, s.recall,
+                     config.confidence])
+    return rows
+
+
+DETECTION_COLUMNS = [Column("truth"), Column("images"), Column("vehicles"), Column("AP50", ".3f"),
+                     Column("precision", ".3f"), Column("recall", ".3f"), Column("confidence")]
+
+
+def cats_vehicles(data: Path, work: Path) -> Section:
+    """Detection precision/recall/AP50 of the built-in CarNet on real nadir crops (never trained on)."""
     images = sorted((data / "images").glob("*.jpg"))
-    truth = {p.name: yolo_boxes(data / "labels" / f"{p.stem}.txt", 640, 640) for p in images}
-    s = detection_scores(detect_images(make_detection_model("builtin"), images, config, progress=False), truth,
-                         score_threshold=config.confidence)
+    rows = detection_rows(images, lambda p: data / "labels" / f"{p.stem}.txt", {"vehicles": {0}})
     return [Table("cats_vehicles", "Real imagery: detection on cats-vehicles",
-                  "kr-eval real OUT --only cats-vehicles",
-                  [Column("images"), Column("vehicles"), Column("AP50", ".3f"), Column("precision", ".3f"),
-                   Column("recall", ".3f"), Column("confidence")],
-                  [[s.images, s.true_positives + s.false_negatives, s.ap, s.precision, s.recall, config.confidence]],
-                  notes=["Nadir 640×640 crops, IoU 0.5, precision and recall at the default confidence; "
-                         "evaluation only (no licence to train on). Target (#3): AP50 ≥ 0.6."])]
+                  "kr-eval real OUT --only cats-vehicles", DETECTION_COLUMNS, rows,
+                  notes=["Nadir 640×640 crops of Madison street traffic, IoU 0.5, precision and recall at the "
+                         "default confidence; evaluation only (no licence to train on). Target (#13): AP50 ≥ 0.85."])]
+
+
+def aerial_cars(data: Path, work: Path) -> Section:
+    """Detection on the drone frames of aerial-cars (eval/, share-alike: evaluation only, never trained on)."""
+    images = sorted((data / "eval").glob("*.jpg"))
+    rows = detection_rows(images, lambda p: p.with_suffix(".txt"),
+                          {"cars and minibuses": {0, 3}, "all vehicles (also trucks, buses)": {0, 1, 2, 3}})
+    return [Table("aerial_cars", "Real imagery: detection on aerial-cars/eval",
+                  "kr-eval real OUT --only aerial-cars", DETECTION_COLUMNS, rows,
+                  notes=["1920×1080 DJI video frames of Minsk streets (nadir, ~0.06 m/px), IoU 0.5; cyclists are "
+                         "not counted. Its README warns that some cars at the borders are unlabelled, so a few "
+                         "false positives are real cars. The detector was fine-tuned on aerial-cars/train (KIT "
+                         "AIS, Munich), never on these. Target (#13): AP50 ≥ 0.85."])]
 
 
 def uas_columbus(data: Path, work: Path) -> Section:
@@ -73,6 +100,7 @@ def uas_columbus(data: Path, work: Path) -> Section:
 
 CHECKS = [
     Check("cats-vehicles", "cats-vehicles", cats_vehicles),
+    Check("aerial-cars", "aerial-cars", aerial_cars),
     Check("uas-columbus", "uas-columbus", uas_columbus),
     Check("ilkeston", "ilkeston", ilkeston_section),
     Check("brighton-beach", "brighton-beach", brighton_section),

@@ -1,6 +1,8 @@
 """Train CarNet on domain-randomized simulator renders (a developer script, not a user command).
 
     python -m keyregion.bench.training --seed 0 --out keyregion/detection/weights/carnet.pt
+    python -m keyregion.bench.training --seed 0 --init carnet.pt --real DATA/aerial-cars/train \
+        --iterations 1000 --scenes 500 --out keyregion/detection/weights/carnet.pt     # + real cars
 
 Why the data look the way they do:
 - many small random scenes (a lot with stall rows, scattered cars, roads with traffic and
@@ -9,7 +11,10 @@ Why the data look the way they do:
 - random sun, exposure, tint, haze and shadow strength, then rotated crops (cars at any heading)
   and heavy photometric damage (blur, resampling, noise, JPEG, colour, gamma, greyscale), because
   the simulator is cleaner than any camera and the model must not learn its exact look;
-- crops without cars (roofs, roads, lawns, empty lots) are part of the mix, as negatives.
+- crops without cars (roofs, roads, lawns, empty lots) are part of the mix, as negatives;
+- with `--real FOLDER` (KIT AIS aerial images, `aerial-cars/train`, CC-BY 3.0) a share of every
+  batch is real crops (`real_crops.py`), fine-tuning from `--init` weights: real paint, shadows
+  and street clutter the simulator does not draw. One image in five is held out and scored.
 Scene seeds start at 1000: world seeds 0–99 belong to the benchmark and are never trained on.
 The same command gives the same weights on the same machine (fixed seeds, deterministic ops,
 two threads). Held-out scenes (their own seeds) are scored by AP at IoU 0.5.
@@ -35,10 +40,12 @@ import torch.nn.functional as F
 from ..detection.carnet import STRIDE, CarNet, decode, suppress_duplicates
 from ..detection.sliced import Detection
 from ..evaluation import detection_scores
+from ..fileio import file_sha256
 from ..sim.fly import car_corners
 from ..sim.render import Light, render_day, world_to_pixel
 from ..sim.scene import (Building, Car, ParkingLot, Road, Scene, Tree, axes, park_cars, rect_corners, road_cars,
                          scattered_cars, stall_rows)
+from .real_crops import read_yolo_folder, real_crops, split_held_out
 
 TRAIN_SEED_BASE = 1000          # scene seeds below 1000 are reserved (benchmark worlds use 0–99)
 VAL_SEED_BASE = 900_000         # held-out scenes, the same for every training seed
@@ -63,6 +70,11 @@ class Recipe:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup: int = 100
+    real_fraction: float = 0.0            # share of each batch cut from real images (with --real)
+    real_crops: int = 4000
+    real_scale: tuple[float, float] = (1.0, 2.9)   # upsampling of the 0.13 m/px KIT images: 0.045–0.13 m/px
+    real_held_out_scales: tuple[float, ...] = (1.0, 2.0)
+    real_held_out_crops: int = 100        # per scale
 
 
 # ---------------------------------------------------------------- scenes
@@ -380,8 +392,51 @@ def _schedule(step: int, recipe: Recipe) -> float:
     return 0.5 * (1 + math.cos(math.pi * (step - recipe.warmup) / max(1, recipe.iterations - recipe.warmup)))
 
 
-def train(seed: int, out: Path, recipe: Recipe, command: str) -> dict:
-    """Generate data, train, score the held-out scenes, write weights and the training record."""
+KIT_CREDIT = ("KIT AIS Data Set (Karlsruhe Institute of Technology, IPF), CC-BY 3.0, "
+              "via jekhor/aerial-cars-dataset train/")
+
+
+def real_data(folder: Path, seed: int, recipe: Recipe) -> tuple[tuple[np.ndarray, list[np.ndarray]],
+                                                               tuple[np.ndarray, list[np.ndarray]], dict]:
+    """Damaged training crops from four images in five, clean held-out crops from the fifth, and their record."""
+    train_images, held_images = split_held_out(read_yolo_folder(folder))
+    images, labels = real_crops(train_images, recipe.real_crops, recipe.crop_px, recipe.real_scale, seed)
+    rng = np.random.default_rng([seed, 13])
+    images = np.stack([damage(rng, im) if rng.random() < 0.5 else im for im in images])
+    held = [real_crops(held_images, recipe.real_held_out_crops, recipe.crop_px, (s, s), seed + 1)
+            for s in recipe.real_held_out_scales]
+    record = {"folder": "/".join(folder.resolve().parts[-2:]), "credit": KIT_CREDIT,
+              "training_images": [im.name for im in train_images], "held_out_images": [im.name for im in held_images],
+              "training_crops": len(images), "training_cars": sum(int(lab[:, 4].sum()) for lab in labels)}
+    return (images, labels), (np.concatenate([h[0] for h in held]), [lab for h in held for lab in h[1]]), record
+
+
+def _batch_indices(rng: np.random.Generator, recipe: Recipe, n_synthetic: int, n_real: int) -> list[tuple[bool, int]]:
+    """(is_real, index) for one batch: a fixed share real when real crops are given."""
+    k = round(recipe.batch * recipe.real_fraction) if n_real else 0
+    return ([(False, int(i)) for i in rng.integers(0, n_synthetic, recipe.batch - k)]
+            + [(True, int(i)) for i in rng.integers(0, n_real, k)])
+
+
+def held_out_ap(model: CarNet, groups: dict[str, tuple[np.ndarray, list[np.ndarray]]]) -> dict[str, float]:
+    """AP50 per named group of held-out crops, and over the synthetic ones together ("all")."""
+    found = {name: detect_batch(model, images) for name, (images, _) in groups.items()}
+    truth = {name: [lab[lab[:, 4] == 1, :4] for lab in labels] for name, (_, labels) in groups.items()}
+    ap = {name: round(average_precision(found[name], truth[name]), 4) for name in groups}
+    synthetic = [f"{g:g}" for g in VAL_GSDS]
+    ap["all"] = round(average_precision([d for n in synthetic for d in found[n]], [t for n in synthetic for t in truth[n]]), 4)
+    return ap
+
+
+def _record_of(weights: Path) -> dict | None:
+    """The training record beside `weights` (how they were made), so a fine-tuning chain stays reproducible."""
+    path = weights.with_suffix(".json")
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def train(seed: int, out: Path, recipe: Recipe, command: str, init: Path | None = None,
+          real: Path | None = None) -> dict:
+    """Generate data, train (from `init` weights if given), score the held-out crops, write weights and record."""
     start = time.perf_counter()
     torch.manual_seed(seed)
     torch.set_num_threads(2)
@@ -394,20 +449,34 @@ def train(seed: int, out: Path, recipe: Recipe, command: str) -> dict:
     val_seeds = [VAL_SEED_BASE + 10_000 * k + i for k in range(len(VAL_GSDS)) for i in range(recipe.val_scenes_per_gsd)]
     val_gsds = [g for g in VAL_GSDS for _ in range(recipe.val_scenes_per_gsd)]
     val_images, val_labels = make_dataset(val_seeds, val_gsds, recipe.val_crops_per_scene, recipe)
+    per_gsd = len(val_images) // len(VAL_GSDS)
+    held_out = {f"{g:g}": (val_images[k * per_gsd:(k + 1) * per_gsd], val_labels[k * per_gsd:(k + 1) * per_gsd])
+                for k, g in enumerate(VAL_GSDS)}
+    real_train: tuple[np.ndarray, list[np.ndarray]] = (np.zeros((0,)), [])
+    real_record = None
+    if real is not None:
+        real_train, real_held, real_record = real_data(real, seed, recipe)
+        held_out["real"] = real_held
     generated = time.perf_counter()
     n_cars = sum(int(lab[:, 4].sum()) for lab in labels)
-    print(f"data: {len(images)} training crops ({n_cars} cars, {sum(len(lab) == 0 for lab in labels)} empty), "
-          f"{len(val_images)} held-out crops, {generated - start:.0f} s", flush=True)
+    print(f"data: {len(images)} synthetic training crops ({n_cars} cars, {sum(len(lab) == 0 for lab in labels)} "
+          f"empty), {len(real_train[1])} real, {len(val_images)} + {len(held_out.get('real', ((), []))[1])} "
+          f"held-out crops, {generated - start:.0f} s", flush=True)
 
     model = CarNet()
+    if init is not None:
+        model.load_state_dict(torch.load(init, map_location="cpu", weights_only=True))
+        print(f"from {init}: held-out AP50 {held_out_ap(model, held_out)}", flush=True)
+        model.train()
     optimiser = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: _schedule(step, recipe))
     curve, window = [], []
     model.train()
     for step in range(recipe.iterations):
-        pick = rng.integers(0, len(images), recipe.batch)
-        flips = rng.integers(0, 8, recipe.batch)
-        batch = [dihedral(images[i], labels[i], k) for i, k in zip(pick, flips)]
+        picks = _batch_indices(rng, recipe, len(images), len(real_train[1]))
+        flips = rng.integers(0, 8, len(picks))
+        batch = [dihedral(real_train[0][i], real_train[1][i], k) if is_real else dihedral(images[i], labels[i], k)
+                 for (is_real, i), k in zip(picks, flips)]
         x = torch.from_numpy(np.stack([im for im, _ in batch])).permute(0, 3, 1, 2).float().div_(255)
         loss = losses(model(x), targets([lab for _, lab in batch], recipe.crop_px))
         optimiser.zero_grad(set_to_none=True)
@@ -426,23 +495,20 @@ def train(seed: int, out: Path, recipe: Recipe, command: str) -> dict:
     trained = time.perf_counter()
 
     model.eval()
-    detections = detect_batch(model, val_images)
-    truths = [lab[lab[:, 4] == 1, :4] for lab in val_labels]
-    per_gsd = len(val_images) // len(VAL_GSDS)
-    ap = {f"{g:g}": round(average_precision(detections[k * per_gsd:(k + 1) * per_gsd], truths[k * per_gsd:(k + 1) * per_gsd]), 4)
-          for k, g in enumerate(VAL_GSDS)}
-    ap["all"] = round(average_precision(detections, truths), 4)
+    ap = held_out_ap(model, held_out)
     print(f"held-out AP50: {ap}", flush=True)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out)
     record = {
         "command": command, "seed": seed, "iterations": recipe.iterations, "recipe": asdict(recipe),
+        "init": None if init is None else {"file": init.name, "sha256": file_sha256(init), "record": _record_of(init)},
         "data": {"training_crops": len(images), "training_cars": n_cars,
                  "empty_crops": sum(len(lab) == 0 for lab in labels),
                  "scene_seeds": [train_seeds[0], train_seeds[-1]],
                  "held_out_scene_seeds": [val_seeds[0], val_seeds[-1]], "held_out_crops": len(val_images),
-                 "held_out_cars": sum(len(t) for t in truths), "held_out_gsd_m": list(VAL_GSDS)},
+                 "held_out_cars": sum(int(lab[:, 4].sum()) for lab in val_labels), "held_out_gsd_m": list(VAL_GSDS),
+                 "real": real_record},
         "held_out_ap50": ap, "loss_curve": curve,
         "parameters": sum(p.numel() for p in model.parameters()),
         "seconds": {"data": round(generated - start, 1), "training": round(trained - generated, 1),
@@ -454,15 +520,22 @@ def train(seed: int, out: Path, recipe: Recipe, command: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Train the built-in CarNet car detector on simulator renders.")
+    parser = argparse.ArgumentParser(description="Train the built-in CarNet car detector on simulator renders "
+                                                 "(and real KIT AIS crops with --real).")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("keyregion/detection/weights/carnet.pt"))
     parser.add_argument("--iterations", type=int, default=Recipe.iterations)
     parser.add_argument("--scenes", type=int, default=Recipe.scenes)
+    parser.add_argument("--init", type=Path, help="start from these weights (fine-tuning)")
+    parser.add_argument("--real", type=Path, help="aerial-cars/train: real KIT AIS crops in every batch (CC-BY 3.0)")
+    parser.add_argument("--real-fraction", type=float, default=0.5)
+    parser.add_argument("--lr", type=float, default=Recipe.lr)
+    parser.add_argument("--warmup", type=int, default=Recipe.warmup)
     args = parser.parse_args(argv)
-    recipe = replace(Recipe(), iterations=args.iterations, scenes=args.scenes)
+    recipe = replace(Recipe(), iterations=args.iterations, scenes=args.scenes, lr=args.lr, warmup=args.warmup,
+                     real_fraction=args.real_fraction if args.real else 0.0)
     command = "python -m keyregion.bench.training " + " ".join(sys.argv[1:] if argv is None else argv)
-    record = train(args.seed, args.out, recipe, command)
+    record = train(args.seed, args.out, recipe, command, init=args.init, real=args.real)
     print(f"wrote {args.out} and {args.out.with_suffix('.json')} in {record['seconds']['total']:.0f} s")
 
 

@@ -20,6 +20,7 @@ from sahi.prediction import ObjectPrediction
 from torch import Tensor
 
 from ..fileio import file_sha256
+from ..ort import onnxruntime
 from .carnet import WEIGHTS_PATH, load_carnet, predict
 
 OUTPUTS = ("heatmap", "size", "offset")
@@ -64,8 +65,7 @@ class OnnxCarNet:
     """CarNet's ONNX export in ONNX Runtime, called like the torch model (so `predict` takes either)."""
 
     def __init__(self, path: str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
-
+        ort = onnxruntime()
         options = ort.SessionOptions()
         # one thread: a second is only ~1.25× faster on an idle 2-core CPU, but 2× slower when one core is busy
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
@@ -81,7 +81,7 @@ def load_onnx_carnet(weights: str | Path | None = None) -> OnnxCarNet | None:
     weights = Path(weights) if weights is not None else WEIGHTS_PATH
     path = weights.with_suffix(".onnx")
     try:
-        import onnxruntime  # noqa: F401
+        onnxruntime()
     except ImportError:
         return None
     if not path.is_file() or not weights.is_file():

@@ -12,13 +12,13 @@ Read forms, so detections from another pipeline can be used as they are:
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 from ..errors import InputError
 from ..fileio import write_json
 from ..flight import frame_name
+from ..text import loads_json
 from .sliced import Detection
 
 
@@ -52,10 +52,10 @@ def read_detections(path: str | Path) -> dict[str, list[Detection]]:
 
 def _load(path: Path):
     try:
-        return json.loads(path.read_text())
+        return loads_json(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path}: detections file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise InputError(f"{path}: not valid JSON ({exc})") from None
 
 

@@ -92,10 +92,9 @@ def detect(model: DetectionModel, image_rgb: np.ndarray, config: SliceConfig = S
 def detect_images(model: DetectionModel, images: list, config: SliceConfig = SliceConfig(),
                   progress: bool = True) -> dict[str, list[Detection]]:
     """Detections for each image path, keyed by file name, with a progress bar over images."""
-    from tqdm import tqdm
-
     from ..flight import read_image
+    from ..progress import bar as progress_bar
 
     config.validate()
     return {Path(p).name: detect(model, read_image(p), config)
-            for p in tqdm(images, desc="detect", unit="image", disable=not progress)}
+            for p in progress_bar(images, desc="detect", unit="image", disable=not progress)}

@@ -56,7 +56,7 @@ class FileDetections:
         return self.by_name.get(frame_name, [])
 
     def describe(self) -> dict:
-        return {"name": "file", "path": str(self.path)}
+        return {"name": "file", "path": self.path.name}  # a dictionary keeps no path of this machine
 
 
 @dataclass(frozen=True)

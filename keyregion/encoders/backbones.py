@@ -17,7 +17,8 @@ and says exactly which weights it runs (`weights_sha256`, a hash of the tensors 
 
 The keypoint and descriptor heads of the matchers are not tapped: the Omni-Modeler wants what
 the network saw, not what it was trained to output. Weights are only ever read from local
-files (the registry packages carry them); nothing is downloaded.
+files (the registry packages carry them); nothing is downloaded. Each runs in ONNX Runtime where
+its graph exports (`runtime.py`), else in torch: the same maps either way.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from torch import nn
 
 from ..errors import InputError
 from ..fileio import file_sha256
+from .runtime import OnnxTaps, onnx_taps, runtime
 from .vgg import TAPS as VGG_TAPS
 from .vgg import VGG11, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
 
@@ -101,8 +103,17 @@ class Backbone(ABC):
         self.check_layers(layers)
         x = _as_float(images)
         self.check_size(x.shape[3], x.shape[2])
-        out = self._run(x, set(layers))
+        compiled = self._compiled(layers, x.shape[2], x.shape[3])
+        out = compiled(x) if compiled is not None else self._run(x, set(layers))
         return {name: out[name] for name in layers}
+
+    def _compiled(self, layers: tuple[str, ...], height: int, width: int) -> OnnxTaps | None:
+        """The ONNX Runtime taps for these layers and crop size, made once per backbone (None: torch)."""
+        sessions = self.__dict__.setdefault("_sessions", {})
+        key = (layers, height, width, runtime())
+        if key not in sessions:
+            sessions[key] = onnx_taps(self, layers, height, width)
+        return sessions[key]
 
 
 class VGG11Backbone(Backbone):

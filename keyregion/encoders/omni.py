@@ -29,14 +29,13 @@ from sklearn.cluster import KMeans
 from sklearn.decomposition import FastICA
 from sklearn.exceptions import ConvergenceWarning
 
+from ..dictionary import check_encoder_params
 from ..errors import InputError
 from ..formats import ENCODER_FORMAT, ENCODER_VERSION
 from .colour import centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
 
-ASSIGNMENTS = ("soft", "hard")
-HALF_TURNS = ("both", "brighter-left", "none")
 ICA_MAX_ITER = 100  # FastICA may stop unconverged here: 50 and 200 iterations re-identified alike
 SOFTNESS = 0.1      # soft assignment temperature, as a share of the mean squared distance to the nearest word
 
@@ -106,19 +105,16 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         return tuple(self.layers) if self.layers else backbone_class(self.backbone).DEFAULT_LAYERS
 
     def _check(self) -> None:
+        """The parameters against the dictionary schema's (one rule set for files and code), then the backbone's own."""
+        check_encoder_params(self._stored_params(), "OmniModeler")
         kind = backbone_class(self.backbone)
         kind.check_layers(self.tapped)
         kind.check_size(*self.crop_size)
-        checks = [
-            (self.assignment in ASSIGNMENTS, f"assignment {self.assignment!r}: choose soft or hard"),
-            (self.half_turn in HALF_TURNS, f"half_turn {self.half_turn!r}: choose one of {', '.join(HALF_TURNS)}"),
-            (1 <= self.n_letters <= 512, f"n_letters {self.n_letters} must be 1 to 512"),
-            (2 <= self.n_words <= 4096, f"n_words {self.n_words} must be 2 to 4096"),
-            (self.colour_weight >= 0, f"colour weight {self.colour_weight} must be ≥ 0"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise InputError(message)
+
+    def _stored_params(self) -> dict:
+        """The parameters as a dictionary stores them: lists for tuples, no weights path (it is this machine's)."""
+        return {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
+                if k != "backbone_weights"}
 
     @property
     def network(self) -> Backbone:
@@ -233,9 +229,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         """Everything needed to encode elsewhere, as plain JSON numbers, lists and strings."""
         if not hasattr(self, "layer_models_"):
             raise InputError("the Omni-Modeler is not fitted: nothing to save")
-        params = {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
-                  if k != "backbone_weights"}
-        params["layers"] = list(self.tapped)  # explicit, so a later default cannot change what it means
+        params = {**self._stored_params(), "layers": list(self.tapped)}  # explicit: a later default changes nothing
         net = self.network
         return {"format": ENCODER_FORMAT, "version": ENCODER_VERSION, "params": params,
                 "backbone": {"name": net.name, "id": net.backbone_id, "weights_sha256": net.weights_sha256,
@@ -253,15 +247,13 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {ENCODER_FORMAT!r})")
         if state.get("version") != ENCODER_VERSION:
             raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSION}")
+        check_encoder_params(state.get("params"))
         expected = state["backbone"]
         params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **state["params"]}
         if params["backbone"] != expected.get("name", params["backbone"]):
             raise InputError(f"Omni-Modeler state names backbone {params['backbone']!r} in its params and "
                              f"{expected.get('name')!r} in its backbone record")
-        try:
-            model = cls(**params, backbone_weights=backbone_weights)
-        except TypeError as e:
-            raise InputError(f"Omni-Modeler state has parameters this keyregion does not know ({e})") from e
+        model = cls(**params, backbone_weights=backbone_weights)
         model._check()
         if model.backbone == "vgg11" and backbone_weights is None and expected["id"].startswith("vgg11-random:"):
             # the seeded random VGG-11, not whatever the hub cache holds now

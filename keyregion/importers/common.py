@@ -6,17 +6,17 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from ..camera import Intrinsics
 from ..errors import InputError
-from ..flight import TELEMETRY_COLUMNS, TelemetryRow, frame_name, write_metadata, write_rows
+from ..flight import TELEMETRY_COLUMNS, TelemetryRow, checked_rows, frame_name, write_metadata, write_rows
+from ..progress import bar
 
 # The common DJI wide lens is 24 mm full-frame equivalent: 2 atan(18 / 24) = 73.7 deg across
 # the sensor width, which 16:9 video keeps (it crops the 4:3 sensor in height only).
@@ -124,18 +124,30 @@ def lens_camera(width: int, height: int, fx: float | None, hfov_deg: float | Non
 
 
 def progress_bar(items: Iterable, progress: bool, desc: str, total: int | None = None) -> Iterable:
-    """A tqdm bar over `items` that `progress=False` (kr-import -q) hides."""
-    return tqdm(items, desc=desc, total=total, unit="frame", disable=not progress, leave=False)
+    """A progress bar over `items` that `progress=False` (kr-import -q) hides."""
+    return bar(items, desc=desc, total=total, unit="frame", disable=not progress, leave=False)
 
 
 def finish(root: Path, out: Path, camera: Intrinsics, fps: float, source: str, notes: Sequence[str],
            rows: Sequence[TelemetryRow], frames: list[dict], warnings: Sequence[str], started: float) -> ImportSummary:
-    """Write telemetry.csv and flight.json into the folder being built; summarise."""
+    """Write telemetry.csv and flight.json into the folder being built; summarise. The rows are
+    checked as `Flight.open` will check them, so an import never writes a flight that is refused."""
+    warnings = list(warnings)
+    rows = list(checked_rows((f"{source}, frame {row.frame}", row) for row in _above_ground(rows, warnings)))
     write_rows(root / "telemetry.csv", rows, TELEMETRY_COLUMNS)
     write_metadata(root, camera, fps, source, " ".join(notes), frames=frames)
     with_gps = sum(row.lat is not None and row.lon is not None for row in rows)
-    return ImportSummary(str(out), len(rows), with_gps, camera.to_json(), source, round(fps, 6), list(warnings),
+    return ImportSummary(str(out), len(rows), with_gps, camera.to_json(), source, round(fps, 6), warnings,
                          round(time.perf_counter() - started, 2))
+
+
+def _above_ground(rows: Sequence[TelemetryRow], warnings: list[str]) -> list[TelemetryRow]:
+    """The rows with a logged height ≤ 0 (still on the ground, or a take-off point above the
+    terrain below) left without one, and a warning that counts them: no flight has a height ≤ 0."""
+    low = sum(row.alt_m is not None and row.alt_m <= 0 for row in rows)
+    if low:
+        warnings.append(f"{low} of {len(rows)} frames logged a height ≤ 0 m (on the ground?): alt_m left empty there")
+    return [replace(row, alt_m=None) if row.alt_m is not None and row.alt_m <= 0 else row for row in rows]
 
 
 def note_missing_gps(rows: Sequence[TelemetryRow], warnings: list[str], what: str) -> None:

@@ -13,12 +13,12 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from ..detection.sliced import Detection
 from ..errors import InputError
 from ..filtering import FilterConfig, Measurement, TrackFilter
 from ..flight import Flight, frame_name
+from ..progress import bar as progress_bar
 from ..registration import COLD_START_HELP
 from ..tracks import TrackPoint
 from .localizers import Localizer, Prior
@@ -54,7 +54,7 @@ def locate_flight(flight: Flight, localizer: Localizer, detections: Detections |
 
 def _frames(flight: Flight, localizer: Localizer, detections: Detections | None, track: TrackFilter,
             init: Prior | None, progress: bool) -> Iterator[FrameResult]:
-    bar = tqdm(flight.telemetry, desc="kr-locate", unit="frame", disable=not progress)
+    bar = progress_bar(flight.telemetry, desc="kr-locate", unit="frame", disable=not progress)
     locked, status, heading = 0, "nofix", None
     for row in bar:
         image = flight.read_frame(row.frame)

@@ -228,7 +228,7 @@ def path_picture(world: World, positions: np.ndarray, footprints: list[np.ndarra
 def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwrite: bool = False,
                     progress: bool = True) -> dict:
     """Write a flight folder over `world`; returns a summary (frames, length, seconds, warnings)."""
-    from tqdm import tqdm
+    from ..progress import bar as progress_bar
 
     config.validate()
     start = time.perf_counter()
@@ -287,7 +287,8 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
                                      (intr.width, intr.height))
         corners = car_corners(cars)
         labels = {}
-        for i, pose in enumerate(tqdm(poses, desc=f"flight {Path(out).name}", unit="frame", disable=not progress)):
+        frames = progress_bar(poses, desc=f"flight {Path(out).name}", unit="frame", disable=not progress)
+        for i, pose in enumerate(frames):
             image = render_frame(scene_rgb, world, intr, pose, config, rng)
             write_frame(tmp, i, image, config.jpeg_quality)
             labels[frame_name(i)] = car_labels(intr, pose, cars, corners)

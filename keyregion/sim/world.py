@@ -104,12 +104,13 @@ def make_world(config: WorldConfig) -> World:
 
 def write_world(world: World, out: str | Path, overwrite: bool = False, progress: bool = True) -> dict:
     """Render and write the world folder atomically; returns a summary for the CLI."""
-    from tqdm import tqdm
+    from ..progress import bar as progress_bar
 
     cfg, scene = world.config, world.scene
     start = time.perf_counter()
     crs = world.frame.crs
-    with atomic_folder(out, overwrite) as tmp, tqdm(total=4, desc="world", unit="step", disable=not progress) as bar:
+    with atomic_folder(out, overwrite) as tmp, \
+            progress_bar(total=4, desc="world", unit="step", disable=not progress) as bar:
         ground = render_ground(scene, world.light, cfg.gsd_m, cfg.seed)
         write_geotiff(tmp / "ground.tif", ground, world.transform(cfg.gsd_m), crs, jpeg_quality=92)
         bar.update()
