@@ -187,7 +187,7 @@ def pipeline_section(work: Path) -> list[str]:
     kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(work / "first.json"))
     first = time.perf_counter() - start  # includes building the map index
     m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "-o", str(dictionary),
-           "--png", str(IMG / "identities_fp1.png"))
+           "--png", str(IMG / "identities_fp1.png"), "--overwrite")
     d = IdentityDictionary.load(dictionary)
     frame = d.local_frame()
     cars, seen = flight_cars(setup / "fp1_300ft")
@@ -517,10 +517,109 @@ def speed_section(work: Path) -> list[str]:
             "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s.", ""]
 
 
+ENDURANCE_FRAMES = 3600   # one hour at the simulator's default 1 frame/s
+
+
+def endurance_flight(source: Path, out: Path, frames: int = ENDURANCE_FRAMES) -> Path:
+    """A flight of `frames` frames at `source`'s rate: its frames played forward, then backward, and
+    again (so the track stays continuous), the frames linked, not copied."""
+    from dataclasses import replace
+
+    from keyregion.flight import TELEMETRY_COLUMNS, Flight, frame_name, write_metadata, write_rows
+
+    flight = Flight.open(source)
+    (out / "frames").mkdir(parents=True)
+    cycle = flight.telemetry + flight.telemetry[::-1]
+    truth = {r.frame: r for r in flight.truth()}
+    step = 1.0 / flight.fps
+    rows, truth_rows = [], []
+    for i in range(frames):
+        r = cycle[i % len(cycle)]
+        (out / "frames" / frame_name(i)).symlink_to(flight.frame_path(r.frame).resolve())
+        rows.append(replace(r, frame=i, time_s=i * step))
+        truth_rows.append(replace(truth[r.frame], frame=i, time_s=i * step))
+    write_rows(out / "telemetry.csv", rows, TELEMETRY_COLUMNS)
+    write_rows(out / "truth.csv", truth_rows, TELEMETRY_COLUMNS)
+    write_metadata(out, flight.camera, flight.fps, flight.source, f"{source.name} forward and back, {frames} frames")
+    return out
+
+
+def sampled_run(command: list[str], every_s: float = 2.0) -> tuple[list[tuple[float, float]], list[tuple[float, int]], int]:
+    """Run a command, sampling its resident memory (MB) and its progress lines (frames done) over time."""
+    import re
+    import subprocess
+    import threading
+
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    memory, progress, start = [], [], time.perf_counter()
+
+    def read_progress() -> None:
+        for line in process.stderr:
+            found = re.search(r"(\d+)/(\d+) frame", line)
+            if found:
+                progress.append((time.perf_counter() - start, int(found.group(1))))
+
+    reader = threading.Thread(target=read_progress, daemon=True)
+    reader.start()
+    while process.poll() is None:
+        try:
+            status = Path(f"/proc/{process.pid}/status").read_text()
+            rss_kb = int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS")))
+            memory.append((time.perf_counter() - start, rss_kb / 1024))
+        except (OSError, StopIteration):
+            pass
+        time.sleep(every_s)
+    reader.join()
+    return memory, progress, process.returncode
+
+
+def endurance_section(work: Path) -> list[str]:
+    """An hour of frames through kr-locate: memory over time and frames/s at the start and at the end."""
+    import sys
+
+    from matplotlib.figure import Figure
+
+    from keyregion.plots import save_figure
+
+    setup = paper_setup(work)
+    dictionary = work / "fp1.json"
+    if not dictionary.exists():
+        kr("kr-map", str(setup / "fp1_300ft"), "--map", str(setup / "world" / "map.tif"), "-o", str(dictionary))
+    flight = endurance_flight(setup / "fp2_300ft", work / "endurance")
+    exe = str(Path(sys.executable).with_name("kr-locate"))
+    memory, progress, code = sampled_run([exe, str(flight), "--dictionary", str(dictionary), "-o",
+                                          str(work / "endurance.csv"), "--truth", str(flight / "truth.csv")])
+    if code:
+        raise RuntimeError(f"kr-locate on the endurance flight exited {code}")
+    t, mb = np.array(memory).T
+    pt, done = np.array(progress).T
+    ten = 600.0
+    first = np.interp(ten, pt, done) / ten
+    last = (done[-1] - np.interp(pt[-1] - ten, pt, done)) / ten
+    settled = mb[t >= min(60.0, t[-1] / 4)]
+    growth = float(np.median(mb[-10:]) - settled[0])
+    fig = Figure(figsize=(8, 3))
+    ax = fig.add_subplot()
+    ax.plot(t / 60, mb)
+    ax.set_xlabel("minutes"), ax.set_ylabel("resident memory, MB"), ax.set_title(f"kr-locate, {ENDURANCE_FRAMES} frames")
+    save_figure(IMG / "endurance_memory.png", fig)
+    return ["## Endurance: an hour of frames through kr-locate", "",
+            f"Machine: {machine()}. `kr-locate` key-region mode on {ENDURANCE_FRAMES} frames (one hour at 1 frame/s): "
+            "Flight Path #2 at 300 ft played forward and back, its frames linked, new times; resident memory sampled "
+            "every 2 s from /proc, frames done read from its log-mode progress lines.", "",
+            "| frames | wall time | memory after the first minute | memory at the end | growth | "
+            "frames/s, first 10 min | frames/s, last 10 min |", "|---|---|---|---|---|---|---|",
+            f"| {ENDURANCE_FRAMES} | {t[-1] / 60:.1f} min | {settled[0]:.0f} MB | {np.median(mb[-10:]):.0f} MB | "
+            f"{growth:+.0f} MB | {first:.2f} | {last:.2f} |", "",
+            "Targets (#18): growth ≤ 50 MB over the hour; frames/s in the last 10 minutes within 5 % of the first 10.",
+            "", "![endurance memory](img/endurance_memory.png)", ""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
-            "columbus": columbus_section, "quick": quick_section, "speed": speed_section}
+            "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
+            "endurance": endurance_section}
 
 
 def main(target: str, only: list[str]) -> None:

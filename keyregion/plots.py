@@ -58,7 +58,8 @@ STATUS_COLOURS = {"lock": "#2ca02c", "coast": "#ff7f0e", "nofix": "#7f7f7f"}
 _TRUTH_LINE = "#1f77b4"
 
 
-def _save_figure(path: str | Path, fig: Figure) -> Path:
+def save_figure(path: str | Path, fig: Figure) -> Path:
+    """Draw `fig` off-screen and write it as a PNG, atomically."""
     FigureCanvasAgg(fig)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
@@ -142,7 +143,7 @@ def plot_track(path: str | Path, points: Sequence[TrackPoint], truth_rows: Seque
     ax.set_title(title)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize="small", framealpha=0.85)
-    return _save_figure(path, fig)
+    return save_figure(path, fig)
 
 
 def _status_spans(times: np.ndarray, statuses: Sequence[str]) -> list[tuple[float, float, str]]:
@@ -195,7 +196,7 @@ def plot_errors(path: str | Path, points: Sequence[TrackPoint]) -> Path:
     ax.grid(True, alpha=0.3)
     line_handles, _ = ax.get_legend_handles_labels()
     ax.legend(handles=line_handles + handles, loc="upper right", fontsize="small", framealpha=0.85)
-    return _save_figure(path, fig)
+    return save_figure(path, fig)
 
 
 def draw_identities(path: str | Path, dictionary: IdentityDictionary, ref_map: ReferenceMap | None = None) -> Path:
@@ -239,7 +240,7 @@ def draw_identities(path: str | Path, dictionary: IdentityDictionary, ref_map: R
     n_det = int(counts.sum())
     ax.set_title(f"{Path(dictionary.source.get('flight', 'dictionary')).name}: {counts.size} identities, {n_det} detections"
                  + (f" ({n_det / counts.size:.1f} per identity)" if counts.size else ""))
-    return _save_figure(path, fig)
+    return save_figure(path, fig)
 
 
 def _backdrop(ax, ref_map, window, stretch: float) -> None:
