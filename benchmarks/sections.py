@@ -598,7 +598,7 @@ def endurance_section(work: Path) -> list[str]:
     last = (done[-1] - np.interp(pt[-1] - ten, pt, done)) / ten
     settled = mb[t >= min(60.0, t[-1] / 4)]
     growth = float(np.median(mb[-10:]) - settled[0])
-    fig = Figure(figsize=(8, 3))
+    fig = Figure(figsize=(8, 3), layout="constrained")
     ax = fig.add_subplot()
     ax.plot(t / 60, mb)
     ax.set_xlabel("minutes"), ax.set_ylabel("resident memory, MB"), ax.set_title(f"kr-locate, {ENDURANCE_FRAMES} frames")
