@@ -28,7 +28,7 @@ from tests.test_dictionary import ORIGIN, fake_encoder, source
 
 CAMERA = Intrinsics.from_fov(640, 480, 70.0)
 CENTRE = np.array([[CAMERA.cx, CAMERA.cy]])
-DIM = 8
+DIM = 2 + 12 * 4 * 4  # the tiny encoder below: 2 words of one layer, and the HSV colour bins
 
 
 # -- rectification -----------------------------------------------------------------------------
@@ -626,3 +626,10 @@ def test_a_frame_that_does_not_overlap_the_last_one_starts_a_new_chain(encoder_s
 def test_a_chain_needs_two_frames_or_more():
     with pytest.raises(InputError, match="chain-frames"):
         ChainConfig(frames=0)
+
+
+def test_descriptors_of_another_length_than_the_encoder_makes_are_refused(encoder_state):
+    damaged = make_dictionary(encoder_state)
+    damaged.descriptor_dim = DIM - 1
+    with pytest.raises(InputError, match="is not the length of its encoder's descriptors"):
+        KeyRegionLocalizer(damaged, CAMERA)

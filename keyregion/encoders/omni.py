@@ -32,7 +32,7 @@ from sklearn.exceptions import ConvergenceWarning
 from ..dictionary import check_encoder_params
 from ..errors import InputError
 from ..formats import ENCODER_FORMAT, ENCODER_VERSION
-from .colour import centre_histogram
+from .colour import BINS, centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
 
@@ -210,8 +210,14 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         hist = np.sqrt(weights.reshape(n, p, -1).mean(axis=1))  # square root: bursty words count less
         return hist / np.maximum(np.linalg.norm(hist, axis=1, keepdims=True), 1e-12)
 
+    @property
+    def output_dim(self) -> int:
+        """D, the length of a fitted encoder's sentences: its words over all layers, and the colour bins."""
+        colour = int(np.prod(BINS)) if self.colour_weight > 0 else 0
+        return sum(len(self.layer_models_[name].words) for name in self.tapped) + colour
+
     def transform(self, crops: Sequence[Crop | np.ndarray]) -> np.ndarray:
-        """N×D float32 sentences, L2-normalised (D = len(layers)·n_words [+ colour bins])."""
+        """N×D float32 sentences, L2-normalised (D = `output_dim`)."""
         if not hasattr(self, "layer_models_"):
             raise InputError("the Omni-Modeler is not fitted: call fit(crops) or from_state(state) first")
         out = []

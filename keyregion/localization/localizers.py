@@ -25,6 +25,7 @@ from ..camera import Intrinsics
 from ..detection.sliced import Detection
 from ..dictionary import IdentityDictionary
 from ..encoders import OmniModeler
+from ..errors import InputError
 from ..flight import TelemetryRow
 from ..geo import LocalFrame, ReferenceMap
 from ..registration import Registrar, Tracker, camera_position
@@ -81,6 +82,10 @@ class KeyRegionLocalizer:
         self.index = IdentityIndex(dictionary, config)
         self.chain = FrameChain(config.chain) if config.chain.frames > 1 else None
         self.encoder = OmniModeler.from_state(dictionary.encoder, backbone_weights)
+        if self.encoder.output_dim != dictionary.descriptor_dim:
+            raise InputError(f"{dictionary.path or 'dictionary'}: descriptor_dim {dictionary.descriptor_dim} is not the "
+                             f"length of its encoder's descriptors ({self.encoder.output_dim}); the file is damaged: "
+                             "map the flight again")
         self.frame = self.index.frame
         # the mapping flight's height sizes the search around a prior when the barometer is silent
         self.mapping_height_m: float | None = dictionary.source.get("altitude_m")
