@@ -38,7 +38,7 @@ class Check:
 
 def detection_rows(images: list[Path], labels: Callable[[Path], Path], classes: dict[str, set[int]]) -> list[list]:
     """Per class set: images, vehicles, AP50, precision and recall of the built-in CarNet at its confidence."""
-    import cv2
+    from PIL import Image
 
     from ..detection import SliceConfig, make_detection_model
     from ..detection.sliced import detect_images
@@ -46,10 +46,13 @@ def detection_rows(images: list[Path], labels: Callable[[Path], Path], classes: 
 
     config = SliceConfig()
     found = detect_images(make_detection_model("builtin"), images, config, progress=False)
-    sizes = {p.name: cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape[:2] for p in images}
+    sizes = {}
+    for p in images:
+        with Image.open(p) as image:       # the header only: the detector has decoded each image already
+            sizes[p.name] = image.size
     rows = []
     for name, keep in classes.items():
-        truth = {p.name: yolo_boxes(labels(p), sizes[p.name][1], sizes[p.name][0], keep) for p in images}
+        truth = {p.name: yolo_boxes(labels(p), *sizes[p.name], keep) for p in images}
         s = detection_scores(found, truth, score_threshold=config.confidence)
         rows.append([name, s.images, s.true_positives + s.false_negatives, s.ap, s.precision, s.recall,
                      config.confidence])
