@@ -64,6 +64,15 @@ def paper_setup(work: Path) -> Path:
     return setup
 
 
+def fp1_dictionary(work: Path) -> Path:
+    """The dictionary of Flight Path #1 (kr-map's defaults), made once per run: the pipeline section's if it ran."""
+    setup, dictionary = paper_setup(work), work / "fp1.json"
+    if not dictionary.exists():
+        kr("kr-map", str(setup / "fp1_300ft"), "--map", str(setup / "world" / "map.tif"), "--index",
+           str(work / "map_index.npz"), "-o", str(dictionary))
+    return dictionary
+
+
 def simulator_section(work: Path, repeats: int = 3) -> list[str]:
     from keyregion.flight import Flight
 
@@ -487,9 +496,7 @@ def speed_section(work: Path) -> list[str]:
     import os
 
     setup = paper_setup(work)
-    ref_map, dictionary = setup / "world" / "map.tif", work / "speed_fp1.json"
-    kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
-       "-o", str(dictionary))
+    ref_map, dictionary = setup / "world" / "map.tif", fp1_dictionary(work)
     rows = []
     for runtime in ("torch", "onnx"):
         os.environ["KEYREGION_RUNTIME"] = runtime
@@ -582,9 +589,7 @@ def endurance_section(work: Path) -> list[str]:
     from keyregion.plots import save_figure
 
     setup = paper_setup(work)
-    dictionary = work / "fp1.json"
-    if not dictionary.exists():
-        kr("kr-map", str(setup / "fp1_300ft"), "--map", str(setup / "world" / "map.tif"), "-o", str(dictionary))
+    dictionary = fp1_dictionary(work)
     flight = endurance_flight(setup / "fp2_300ft", work / "endurance")
     exe = str(Path(sys.executable).with_name("kr-locate"))
     memory, progress, code = sampled_run([exe, str(flight), "--dictionary", str(dictionary), "-o",
