@@ -491,37 +491,58 @@ class _BusyCore:
 
 
 def speed_section(work: Path) -> list[str]:
-    """kr-locate and kr-map per stage, torch and ONNX Runtime encoders in the same run, quiet and with a core busy."""
+    """kr-locate and kr-map per stage: the code path before #15 and today's in the same run, quiet and with a core busy."""
     import contextlib
     import os
 
+    from keyregion.localization import localizer_modes
+
     setup = paper_setup(work)
     ref_map, dictionary = setup / "world" / "map.tif", fp1_dictionary(work)
+    paths = {"before": ("torch", ["--no-focus"]), "now": ("onnx", [])}
     rows = []
-    for runtime in ("torch", "onnx"):
+
+    def locate(flight: str, *options: str, runtime: str = "onnx", busy: bool = False) -> dict:
         os.environ["KEYREGION_RUNTIME"] = runtime
+        with _BusyCore() if busy else contextlib.nullcontext():
+            return kr("kr-locate", str(setup / flight), *options, "-o", str(work / f"speed_{flight}.csv"),
+                      "--truth", str(setup / flight / "truth.csv"), "--overwrite")
+
+    for flight in ("fp2_300ft", "fp2_200ft"):
+        for path, (runtime, options) in paths.items():
+            for busy in (False, True):
+                t = locate(flight, "--dictionary", str(dictionary), *options, runtime=runtime, busy=busy)
+                st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
+                rows.append(f"| kr-locate key-region, {flight[4:7]} ft | {path}: {runtime} encoder"
+                            f"{', whole frame' if options else ', focus'} | {'one busy' if busy else 'quiet'} | "
+                            f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f} | "
+                            f"{t['fps']:.2f} | {t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
+    for engine in [m for m in ("sift", "xfeat", "lightglue") if m in localizer_modes()]:
         for busy in (False, True):
-            with _BusyCore() if busy else contextlib.nullcontext():
-                t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(dictionary), "-o",
-                       str(work / f"speed_{runtime}_{busy}.csv"), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
-            st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
-            rows.append(f"| kr-locate key-region, 300 ft | {runtime} | {'one busy' if busy else 'quiet'} | "
-                        f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f} | "
-                        f"{t['fps']:.2f} | {t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
+            t = locate("fp2_300ft", "--mode", engine, "--map", str(ref_map), busy=busy)
+            rows.append(f"| kr-locate --mode {engine}, 300 ft | now | {'one busy' if busy else 'quiet'} | register "
+                        f"{1000 * t['stage_seconds']['register']:.0f} | {t['fps']:.2f} | "
+                        f"{t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
+    for path, (runtime, _) in paths.items():
+        os.environ["KEYREGION_RUNTIME"] = runtime
         m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
-               "-o", str(work / f"speed_{runtime}.json"))
+               "-o", str(work / f"speed_{runtime}.json"), "--overwrite")
         st = m["stage_seconds"]
-        rows.append(f"| kr-map, 172 frames | {runtime} | quiet | " + ", ".join(f"{k} {v:.1f} s" for k, v in st.items())
-                    + f" | {m['fps']:.2f} | {m['identities']} identities |")
+        rows.append(f"| kr-map, 172 frames | {path}: {runtime} encoder | quiet | "
+                    + ", ".join(f"{k} {v:.1f} s" for k, v in st.items()) + f" | {m['fps']:.2f} | {m['identities']} identities |")
     os.environ.pop("KEYREGION_RUNTIME")
-    return ["## Speed: per stage, torch against ONNX Runtime encoders (same run, same machine)", "",
-            f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720). `KEYREGION_RUNTIME=torch` is the code path "
-            "before the ONNX encoder; `onnx` the default now. \"One busy\": a process spinning on one of the cores "
-            "throughout. kr-locate: median ms per frame, detect / encode / match / pose; kr-map: seconds per "
-            "stage over the flight.", "",
-            "| command | encoder runtime | other load | per stage | frames/s | accuracy (lock, mean error) |",
+    return ["## Speed: per stage, the code path before #15 and today's (same run, same machine)", "",
+            f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720). *before*: `KEYREGION_RUNTIME=torch "
+            "kr-locate --no-focus` (the torch encoder; every frame detected whole, every car encoded); *now*: the "
+            "defaults (ONNX Runtime encoder in float32; once locked, detection only in the block of slices where the "
+            "filter puts 20 identities, and the descriptors of cars seen in the last frame kept, two of them "
+            "re-encoded as a check: `keyregion/localization/focus.py`). \"One busy\": a process spinning on one of "
+            "the cores throughout. kr-locate: median ms per frame, detect / encode / match / pose; kr-map: seconds "
+            "per stage over the flight.", "",
+            "| command | code path | other load | per stage | frames/s | accuracy (lock, mean error) |",
             "|---|---|---|---|---|---|", *rows,
-            "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s.", ""]
+            "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s, "
+            "SIFT tracking ≥ 8 frames/s, XFeat ≥ 5.", ""]
 
 
 ENDURANCE_FRAMES = 3600   # one hour at the simulator's default 1 frame/s

@@ -1,4 +1,4 @@
-"""`kr-dict`: look into, check and merge identity dictionaries (the JSON files kr-map writes)."""
+"""`kr-dict`: look into, check, merge and convert identity dictionaries (the JSON files kr-map writes)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from keyregion.dictionary import DictionaryError, IdentityDictionary
+from keyregion.dictionary import VERSION, DictionaryError, IdentityDictionary
 from keyregion.dictionary import merge as merge_dictionaries
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
@@ -37,11 +37,12 @@ def info(path, png, map_path, as_json) -> None:
     s = dictionary.summary()
     text = {k: printable(v) for k, v in s.items() if isinstance(v, str)}  # the file's strings: no terminal escapes
     merged = f" + {s['flights'] - 1} merged" if s["flights"] > 1 else ""
+    upgrade = f" (kr-dict convert writes version {VERSION}, a third of the size)" if s["version"] < VERSION else ""
     lines = [(f"{printable(path)}: {s['identities']} identities, {s['detections']} detections "
               f"({s['avg_detections']} per identity, at most {s['max_detections']}), descriptors of "
               f"{s['descriptor_dim']} numbers"),
              (f"flight {text['flight']}{merged}: {s['registered_frames']}/{s['frames']} frames registered by "
-              f"{text['georef']}; created {text['created']}"),
+              f"{text['georef']}; created {text['created']}; format version {s['version']}{upgrade}"),
              (f"encoder {text['encoder']} on {printable(', '.join(s['encoder_layers']))}; detector {text['detector']}; "
               f"IoU threshold {s['iou_threshold']}")]
     if s["area_m2"] is not None:
@@ -97,6 +98,29 @@ def merge(first, second, output, distance_m, overwrite, as_json) -> None:
                "distance_m": distance_m, "output": str(output), "warnings": warnings}
     line = (f"{len(a.identities)} + {len(b.identities)} identities, {joined} seen in both (within {distance_m} m) "
             f"→ {s['identities']} identities, {s['detections']} detections → {output}")
+    report(summary, as_json, [line])
+
+
+@kr_dict.command()
+@_dict_argument
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Dictionary to write.")
+@click.option("--format-version", "version", type=click.IntRange(1, VERSION), default=VERSION, show_default=True,
+              help=f"{VERSION}: descriptors as float16 (compact); 1: as decimal text, for keyregion releases that "
+                   "read only version 1.")
+@overwrite_option
+@json_option
+def convert(path, output, version, overwrite, as_json) -> None:
+    """Rewrite DICT in another format version (by default the current one); identities and encoder unchanged."""
+    dictionary = IdentityDictionary.load(path)
+    dictionary.save(output, overwrite=overwrite, version=version)
+    written = output.stat().st_size
+    n = len(dictionary.identities)
+    summary = {"path": str(path), "output": str(output), "from_version": dictionary.file_version, "version": version,
+               "identities": n, "bytes_in": dictionary.file_bytes, "bytes": written,
+               "bytes_per_identity": round(written / n) if n else None}
+    per_identity = f", {summary['bytes_per_identity']} per identity" if n else ""
+    line = (f"{printable(path)} (version {dictionary.file_version}, {dictionary.file_bytes} bytes) → "
+            f"{printable(output)} (version {version}, {written} bytes{per_identity})")
     report(summary, as_json, [line])
 
 

@@ -18,7 +18,7 @@ from keyregion.fileio import atomic_files, check_new
 from keyregion.filtering import FilterConfig
 from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
-from keyregion.localization import (KEY_REGION, ChainConfig, LocateConfig, build_localizer, locate_flight,
+from keyregion.localization import (KEY_REGION, ChainConfig, FocusConfig, LocateConfig, build_localizer, locate_flight,
                                     localizer_modes, stage_seconds)
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
 from keyregion.plots import plot_errors, plot_track
@@ -71,12 +71,19 @@ def _latlon(ctx, param, value):
               help="Where a frame's own cars give no pose, solve it with the matches of this many consecutive "
                    "frames (carried over by the frame-to-frame homography); for photo surveys that see each car "
                    "once or twice. 1: each frame alone.")
+@click.option("--focus/--no-focus", default=True, show_default=True,
+              help="Once locked, detect only in the slices where the filter puts enough identities and keep the "
+                   "descriptors of cars seen in the last frame (--no-focus: every frame whole, every car encoded).")
 @click.option("--init", "init_latlon", callback=_latlon, help="Rough start position LAT,LON (else a global search).")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
 @click.option("--mavlink", "mavlink_url", help=f"Stream the estimate over MAVLink 2, e.g. {DEFAULT_URL}.")
 @click.option("--mavlink-profile", type=click.Choice(PROFILES), default="gcs", show_default=True,
               help="gcs: a ground station shows the vehicle; autopilot: GPS_INPUT for ArduPilot; both.")
+@click.option("--mavlink-rate", type=float, default=MavlinkConfig().rate_hz, show_default=True,
+              help="Position messages per second; between frames the filter's prediction (ArduPilot wants >= 5).")
+@click.option("--mavlink-vision", is_flag=True,
+              help="Also VISION_POSITION_ESTIMATE about the first lock (autopilot/both; PX4's external vision).")
 @click.option("--realtime", is_flag=True, help="Pace the frames by their timestamps (for a live ground station).")
 @detector_options
 @detections_option
@@ -86,8 +93,9 @@ def _latlon(ctx, param, value):
 @quiet_option
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k,
-           prob_threshold, level_from_overlaps, chain_frames, init_latlon, coast_s, mavlink_url, mavlink_profile,
-           realtime, detector, detections_path, backbone_weights, overwrite, quiet, as_json) -> None:
+           prob_threshold, level_from_overlaps, chain_frames, focus, init_latlon, coast_s, mavlink_url, mavlink_profile,
+           mavlink_rate, mavlink_vision, realtime, detector, detections_path, backbone_weights, overwrite, quiet,
+           as_json) -> None:
     output = output or Path(f"{Path(flight_path).name}_track.csv")
     outputs = output_set(output)
     check_new(outputs.values(), overwrite)
@@ -99,25 +107,28 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
     dictionary = IdentityDictionary.load(dictionary_path) if dictionary_path and mode == KEY_REGION else None
     localizer = build_localizer(mode, flight.camera, dictionary=dictionary, ref_map=ref_map, index=index_path,
                                 config=LocateConfig(k=k, prob_threshold=prob_threshold,
-                                                    chain=ChainConfig(frames=chain_frames)), fallback=fallback,
+                                                    chain=ChainConfig(frames=chain_frames),
+                                                    focus=FocusConfig(window=focus, reuse=focus)), fallback=fallback,
                                 engine_options=None if weights_path is None else {"weights": str(weights_path)},
                                 backbone_weights=backbone_weights, progress=not quiet)
     source = detection_source(flight.frame_names, detector, detections_path) \
         if mode == KEY_REGION else None
-    if mavlink_url:
-        parse_url(mavlink_url)  # a bad URL fails before any frame is processed
-    frames = locate_flight(flight, localizer, source, FilterConfig(coast_s=coast_s), init_latlon, progress=not quiet)
+    filter_config = FilterConfig(coast_s=coast_s)
+    if mavlink_url:  # a bad URL or rate fails before any frame is processed
+        parse_url(mavlink_url)
+        mavlink_config = MavlinkConfig(profile=mavlink_profile, rate_hz=mavlink_rate, vision_position=mavlink_vision,
+                                       filter_config=filter_config)
+    frames = locate_flight(flight, localizer, source, filter_config, init_latlon, progress=not quiet)
     start = time.perf_counter()
     with contextlib.ExitStack() as stack:
-        bridge = stack.enter_context(MavlinkBridge(mavlink_url, MavlinkConfig(profile=mavlink_profile))) \
-            if mavlink_url else None
+        bridge = stack.enter_context(MavlinkBridge(mavlink_url, mavlink_config)) if mavlink_url else None
         pacer = Pacer() if realtime else None
         results = []
         for result in frames:
             if pacer:
                 pacer.wait(result.point.time_s)
             if bridge:
-                bridge.send(result.point)
+                bridge.update(result.point)
             results.append(result)
     seconds = time.perf_counter() - start
     points = [r.point for r in results]

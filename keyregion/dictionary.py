@@ -5,6 +5,10 @@ parked cars seen (identities), where each sits on the ground, every detection of
 descriptor, and the encoder state that made the descriptors, so another machine encodes new
 crops the same way. It is read as data only; nothing is ever unpickled.
 
+Version 2 (written) keeps the descriptors, nine tenths of a version-1 file (read, and written on
+request), as one float16 array inside the JSON: zlib-compressed, base64, SHA-256-checked, decoded
+with `numpy.frombuffer`. Each encoded detection names its row, in file order.
+
 Merged dictionaries keep their first flight in `source` and the others, in order, in
 `source.merged_from`; each detection's `flight` indexes `[source, *source.merged_from]`, so a
 single-flight dictionary is simply the case with no `merged_from` and every `flight` 0.
@@ -12,9 +16,14 @@ single-flight dictionary is simply the case with no `merged_from` and every `fli
 
 from __future__ import annotations
 
+import base64
 import copy
+import hashlib
+import itertools
 import json
 import math
+import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -34,9 +43,11 @@ from .geo import LocalFrame
 from .text import loads_json
 
 FORMAT = "keyregion-identity-dictionary"
-VERSION = 1
+VERSION = 2                # written by default
+VERSIONS = (1, 2)          # read, and written on request
 SCHEMA_RESOURCE = "schemas/dictionary.schema.json"
-DESCRIPTOR_DECIMALS = 6    # unit-norm sentences: ≤ 5e-7 per number, so a cosine moves by < 2e-5 (~7 kB per 960)
+DESCRIPTOR_DTYPE = "<f2"   # version 2: float16, 11 significant bits: a cosine of unit rows moves by < 1e-3
+DESCRIPTOR_DECIMALS = 6    # version 1: ≤ 5e-7 per number, so a cosine moves by < 2e-5 (~7 kB per 960)
 NORM_TOLERANCE = 1e-3      # descriptors are L2-normalised; rounding moves the norm by ~1e-5
 CENTRE_TOLERANCE_M = 0.5   # how far outside its quad an identity's centre may sit
 MIN_SIDE_M = 0.01          # shorter quad sides mean repeated corners
@@ -71,18 +82,22 @@ class DetectionRecord:
         if self.descriptor is not None and (np.ndim(self.descriptor) != 1 or np.size(self.descriptor) == 0):
             raise ValueError(f"frame {self.frame}: a descriptor must be 1-D, got {np.shape(self.descriptor)}")
 
-    def to_json(self) -> dict:
-        doc = {"flight": int(self.flight), "frame": int(self.frame),
-               "bbox_xyxy": [round(float(v), 2) for v in self.bbox_xyxy], "score": round(float(self.score), 4)}
+    def to_json(self, row: int | None = None) -> dict:
+        """As a file holds it: `flight` only when not 0; the descriptor as `row` of the file's
+        `descriptors` block (version 2) or, without a row, as its numbers (version 1)."""
+        doc = {"flight": int(self.flight)} if self.flight else {}
+        doc.update(frame=int(self.frame), bbox_xyxy=[round(float(v), 2) for v in self.bbox_xyxy],
+                   score=round(float(self.score), 4))
         if self.descriptor is not None:
-            doc["descriptor"] = [round(v, DESCRIPTOR_DECIMALS) or 0 for v in np.asarray(self.descriptor).tolist()]
+            doc["descriptor"] = row if row is not None else [round(v, DESCRIPTOR_DECIMALS) or 0
+                                                             for v in np.asarray(self.descriptor).tolist()]
         return doc
 
     @classmethod
-    def from_json(cls, d: dict) -> DetectionRecord:
+    def from_json(cls, d: dict, descriptor: np.ndarray | None = None) -> DetectionRecord:
+        """`descriptor`: the vector the file's `descriptor` stands for (the file's own numbers are read by `load`)."""
         x1, y1, x2, y2 = (float(v) for v in d["bbox_xyxy"])
-        return cls(int(d["frame"]), (x1, y1, x2, y2), float(d["score"]), None if d.get("descriptor") is None else np.asarray(d["descriptor"], np.float32),
-                   int(d.get("flight", 0)))
+        return cls(int(d["frame"]), (x1, y1, x2, y2), float(d["score"]), descriptor, int(d.get("flight", 0)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,27 +112,33 @@ class Identity:
     heading_deg: float            # long axis, clockwise from north, [0, 180)
     detections: list[DetectionRecord] = field(default_factory=list)
 
-    def to_json(self) -> dict:
+    def to_json(self, rows: Iterator[int] | None = None) -> dict:
+        """`rows` numbers the encoded detections' descriptors (version 2); without it they are written out."""
         lat, lon = self.center_latlon
         return {"id": int(self.id), "center": {"lat": round(float(lat), 8), "lon": round(float(lon), 8)},
                 "corners": [[round(float(a), 8), round(float(b), 8)] for a, b in np.asarray(self.corners_latlon)],
                 "length_m": round(float(self.length_m), 3), "width_m": round(float(self.width_m), 3),
                 "heading_deg": round(float(self.heading_deg) % 180.0, 2) % 180.0,
-                "detections": [d.to_json() for d in self.detections]}
+                "detections": [d.to_json(next(rows) if rows is not None and d.descriptor is not None else None)
+                               for d in self.detections]}
 
     @classmethod
-    def from_json(cls, d: dict) -> Identity:
+    def from_json(cls, d: dict, descriptors: Iterator[np.ndarray]) -> Identity:
+        """`descriptors`: the file's descriptors in file order; each encoded detection takes the next."""
         return cls(int(d["id"]), (float(d["center"]["lat"]), float(d["center"]["lon"])),
                    np.asarray(d["corners"], np.float64), float(d["length_m"]), float(d["width_m"]),
-                   float(d["heading_deg"]), [DetectionRecord.from_json(x) for x in d["detections"]])
+                   float(d["heading_deg"]),
+                   [DetectionRecord.from_json(x, next(descriptors) if "descriptor" in x else None)
+                    for x in d["detections"]])
 
 
 @dataclass(eq=False)
 class IdentityDictionary:
     """A mapping flight's identities and the encoder of their descriptors (DESIGN.md §4).
 
-    `descriptor_dim` defaults to the length of the first descriptor. `path` and `file_bytes`
-    are set by `load` (they are not part of the document). Compare dictionaries through `to_json()`.
+    `descriptor_dim` defaults to the length of the first descriptor. `path`, `file_bytes` and
+    `file_version` are set by `load` (they are not part of the document). Compare dictionaries
+    through `to_json()`.
     """
 
     source: dict
@@ -129,6 +150,7 @@ class IdentityDictionary:
     descriptor_dim: int | None = None
     path: Path | None = field(default=None, init=False, repr=False)
     file_bytes: int | None = field(default=None, init=False, repr=False)
+    file_version: int | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.descriptor_dim is None:
@@ -139,35 +161,47 @@ class IdentityDictionary:
 
     # -- JSON -------------------------------------------------------------------------------
 
-    def to_json(self) -> dict:
-        """The document, numbers rounded as written (a second round trip changes nothing)."""
-        return {"format": FORMAT, "version": VERSION, "created": self.created, "source": _plain(self.source),
-                "detector": _plain(self.detector), "association": _plain(self.association),
-                "encoder": self.encoder, "descriptor_dim": int(self.descriptor_dim),
-                "identities": [i.to_json() for i in self.identities]}
+    def to_json(self, version: int = VERSION) -> dict:
+        """The document in format `version`, numbers rounded as written (a second round trip changes nothing)."""
+        if version not in VERSIONS:
+            raise DictionaryError(f"format version {version}: this keyregion writes {' or '.join(map(str, VERSIONS))}")
+        rows = itertools.count() if version == 2 else None
+        doc = {"format": FORMAT, "version": version, "created": self.created, "source": _plain(self.source),
+               "detector": _plain(self.detector), "association": _plain(self.association),
+               "encoder": self.encoder, "descriptor_dim": int(self.descriptor_dim),
+               "identities": [i.to_json(rows) for i in self.identities]}
+        if rows is not None:
+            doc["descriptors"] = _encode_descriptors(self.descriptors()[0])
+        return doc
 
     @classmethod
     def from_json(cls, doc: Any) -> IdentityDictionary:
         """Build from a parsed document, after `validate` (so a bad one never gets half-used)."""
-        validate(doc)
-        return cls(doc["source"], doc["detector"], doc["association"], doc["encoder"],
-                   [Identity.from_json(i) for i in doc["identities"]], doc["created"], int(doc["descriptor_dim"]))
+        rows = iter(_validated(doc))
+        dictionary = cls(doc["source"], doc["detector"], doc["association"], doc["encoder"],
+                         [Identity.from_json(i, rows) for i in doc["identities"]], doc["created"],
+                         int(doc["descriptor_dim"]))
+        dictionary.file_version = doc["version"]
+        return dictionary
 
-    def save(self, path: str | Path, overwrite: bool = False) -> Path:
+    def save(self, path: str | Path, overwrite: bool = False, version: int = VERSION) -> Path:
         """Validate, then write atomically: an existing file is replaced only with `overwrite` and only whole.
+        `version` 1 is for keyregion releases that read only it (a file three times the size).
 
-        The file has one line per top-level key and per identity, so `grep`, `wc -l` and diffs work.
+        The file has one line per top-level key and per identity (version 2's descriptors: the last
+        line), so `grep`, `wc -l` and diffs work.
         """
-        doc = self.to_json()
+        doc = self.to_json(version)
         try:
             validate(doc)
         except DictionaryError as exc:
             raise DictionaryError(f"not saving {path}: {exc}") from None
         identities = doc.pop("identities")
+        tail = f',\n"descriptors":{_dumps(doc.pop("descriptors"))}' if "descriptors" in doc else ""
         head = ",\n".join(f"{json.dumps(k)}:{_dumps(v)}" for k, v in doc.items())
         body = ",\n".join(_dumps(i) for i in identities)
         with atomic_open(path, "w", overwrite=overwrite, encoding="utf-8") as fh:
-            fh.write("{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]}\n")
+            fh.write("{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]" + tail + "}\n")
         return Path(path)
 
     @classmethod
@@ -237,7 +271,7 @@ class IdentityDictionary:
             "iou_threshold": self.association["iou_threshold"], "area_m2": area, "extent_m": extent,
         }
         if self.path is not None:
-            summary.update(path=str(self.path), bytes=self.file_bytes,
+            summary.update(path=str(self.path), version=self.file_version, bytes=self.file_bytes,
                            bytes_per_identity=round(self.file_bytes / n_ident) if n_ident else None,
                            bytes_per_detection=round(self.file_bytes / n_det) if n_det else None)
         return summary
@@ -357,32 +391,51 @@ def check_encoder_params(params: Any, where: str = "encoder.params") -> None:
         raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path)), [where]))
 
 
-@lru_cache(maxsize=1)
-def _validator() -> Draft202012Validator:
-    """The schema with descriptor items left to numpy (`_check_descriptor`): jsonschema takes ~3 ms per 800 numbers."""
+@lru_cache(maxsize=2)
+def _validator(version: int) -> Draft202012Validator:
+    """The schema for one version: its version branch (`allOf`) resolved, so that jsonschema walks the
+    identities once, not twice, and version 1's descriptor items left to numpy (`_descriptor_rows`):
+    jsonschema takes ~3 ms per 800 numbers."""
     fast = copy.deepcopy(schema())
-    del fast["$defs"]["detection"]["properties"]["descriptor"]["items"]
+    del fast["allOf"]
+    if version == 2:
+        fast["required"].append("descriptors")
+    del fast["$defs"]["descriptor_numbers"]["items"]
+    kind = "descriptor_row" if version == 2 else "descriptor_numbers"
+    fast["$defs"]["detection"]["properties"]["descriptor"] = {"$ref": f"#/$defs/{kind}"}
     return Draft202012Validator(fast)
 
 
 def validate(doc: Any) -> None:
     """Raise DictionaryError naming the first problem (`where: what`), or return if the document is usable.
 
-    Format and version first, then finite numbers, the schema, and what the schema cannot say.
+    Format and version first, then finite numbers, the schema, what the schema cannot say, and the
+    descriptors themselves (version 2: decoded, their hash checked).
     """
+    _validated(doc)
+
+
+def _validated(doc: Any) -> np.ndarray:
+    """`validate`, returning what it had to read anyway: the descriptors, float32, one row per encoded
+    detection in file order."""
     if not isinstance(doc, dict):
         raise DictionaryError(f"not an identity dictionary: the JSON is {_describe(doc)}, expected an object")
     if doc.get("format") != FORMAT:
         raise DictionaryError(f"not a keyregion identity dictionary (format {doc.get('format')!r}, "
                               f"expected {FORMAT!r})")
-    version = doc.get("version")
-    if isinstance(version, int) and not isinstance(version, bool) and version > VERSION:
+    if "version" not in doc:
+        raise DictionaryError("missing key 'version'")
+    version = doc["version"]
+    if type(version) is int and version > VERSION:
         raise DictionaryError(f"version: {version} is newer than this keyregion reads ({VERSION}): upgrade keyregion")
+    if version not in VERSIONS or type(version) is not int:   # before the schema, whose checks depend on it
+        raise DictionaryError(f"version: {_describe(version)}, expected {' or '.join(map(str, VERSIONS))}")
     _check_finite(doc, [])
-    errors = list(_validator().iter_errors(doc))
+    errors = list(_validator(version).iter_errors(doc))
     if errors:
         raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path))))
     _check_semantics(doc)
+    return _descriptor_rows(doc)
 
 
 def _check_finite(value: Any, path: list) -> None:
@@ -421,7 +474,6 @@ def _check_semantics(doc: dict) -> None:
     centres = np.column_stack([e, n])[:len(identities)]
     quads = np.column_stack([e, n])[len(identities):].reshape(-1, 4, 2)
     seen: dict[int, int] = {}
-    dim = doc["descriptor_dim"]
     for k, ident in enumerate(identities):
         where = f"identities[{k}]"
         if ident["id"] in seen:
@@ -445,8 +497,6 @@ def _check_semantics(doc: dict) -> None:
             x1, y1, x2, y2 = det["bbox_xyxy"]
             if not (x2 > x1 and y2 > y1):
                 raise DictionaryError(f"{at}.bbox_xyxy: {det['bbox_xyxy']} needs x2 > x1 and y2 > y1")
-            if "descriptor" in det:
-                _check_descriptor(f"{at}.descriptor", det["descriptor"], dim)
 
 
 def _check_encoder_layers(encoder: dict) -> None:
@@ -500,22 +550,83 @@ def _check_quad(where: str, quad: np.ndarray, centre: np.ndarray) -> None:
                               "swapped?)")
 
 
-def _check_descriptor(where: str, values: list, dim: int) -> None:
-    """The schema's `items: number` (done here, fast), then length, finiteness and unit norm."""
-    bad = next((k for k, v in enumerate(values) if type(v) not in (float, int)), None)
-    if bad is not None:
+def _descriptor_rows(doc: dict) -> np.ndarray:
+    """The encoded detections' descriptors as either version stores them, checked finite and of unit norm:
+    float32, one row per encoded detection in file order."""
+    dim = doc["descriptor_dim"]
+    encoded = [(f"identities[{k}].detections[{j}].descriptor", det["descriptor"])
+               for k, ident in enumerate(doc["identities"]) for j, det in enumerate(ident["detections"])
+               if "descriptor" in det]
+    if doc["version"] == 1:
+        for where, values in encoded:
+            _check_numbers(where, values, dim)
+        rows = np.array([values for _, values in encoded], np.float64).reshape(len(encoded), dim)
+    else:
+        for k, (where, row) in enumerate(encoded):
+            if row != k:
+                raise DictionaryError(f"{where}: row {row}, expected {k} (the encoded detections take the rows of "
+                                      "descriptors in file order)")
+        rows = _decode_descriptors(doc["descriptors"], len(encoded), dim)
+    finite = np.isfinite(rows)
+    if not finite.all():
+        r, c = np.argwhere(~finite)[0]
+        raise DictionaryError(f"{encoded[r][0]}[{c}]: {rows[r, c]} is not a finite number")
+    with np.errstate(over="ignore"):   # a number past float32: norm inf, refused below, with no numpy warning
+        rows = rows.astype(np.float32)
+        norms = np.linalg.norm(rows, axis=1)
+    off = np.flatnonzero(np.abs(norms - 1.0) > NORM_TOLERANCE)
+    if off.size:
+        raise DictionaryError(f"{encoded[off[0]][0]}: norm {norms[off[0]]:.4g}, expected 1 (descriptors are "
+                              "L2-normalised)")
+    return rows
+
+
+def _check_numbers(where: str, values: list, dim: int) -> None:
+    """Version 1: the schema's `items: number` (done here, fast: bools are ints to Python, not to JSON), then
+    the length."""
+    if not set(map(type, values)) <= {float, int}:
+        bad = next(k for k, v in enumerate(values) if type(v) not in (float, int))
         raise DictionaryError(f"{where}[{bad}]: {_describe(values[bad])}, expected a number")
     if len(values) != dim:
         raise DictionaryError(f"{where}: {len(values)} numbers, expected {dim} (descriptor_dim)")
-    x = np.asarray(values, np.float64)
-    finite = np.isfinite(x)
-    if not finite.all():
-        k = int(np.argmin(finite))
-        raise DictionaryError(f"{where}[{k}]: {values[k]} is not a finite number")
-    with np.errstate(over="ignore"):   # a huge number: norm inf, refused below, with no numpy warning on stderr
-        norm = float(np.linalg.norm(x))
-    if abs(norm - 1.0) > NORM_TOLERANCE:
-        raise DictionaryError(f"{where}: norm {norm:.4g}, expected 1 (descriptors are L2-normalised)")
+
+
+def _encode_descriptors(rows: np.ndarray) -> dict:
+    """Version 2's `descriptors` block of N×D rows; `_decode_descriptors` reads it back. zlib's default level:
+    level 9 took 7× as long for 1 % less (Flight Path #1's 2689 × 960)."""
+    with np.errstate(over="ignore"):   # a number past float16 becomes inf, refused by validate, with no numpy warning
+        raw = np.ascontiguousarray(rows, DESCRIPTOR_DTYPE).tobytes()
+    return {"dtype": DESCRIPTOR_DTYPE, "shape": list(rows.shape), "compression": "zlib",
+            "sha256": hashlib.sha256(raw).hexdigest(), "data": base64.b64encode(zlib.compress(raw)).decode("ascii")}
+
+
+def _decode_descriptors(block: dict, n: int, dim: int) -> np.ndarray:
+    """Version 2's block as an n × dim float16 array, read as data: shape, length and SHA-256 checked first,
+    and never more inflated than the shape needs (a zlib bomb stops there)."""
+    if block["shape"] != [n, dim]:
+        raise DictionaryError(f"descriptors.shape: {block['shape']}, expected [{n}, {dim}] (the encoded "
+                              "detections × descriptor_dim)")
+    expected = n * dim * np.dtype(DESCRIPTOR_DTYPE).itemsize
+    try:
+        packed = base64.b64decode(block["data"], validate=True)
+    except ValueError:   # binascii.Error, or characters outside ASCII
+        raise DictionaryError("descriptors.data: not base64 (a damaged or edited file?)") from None
+    inflate = zlib.decompressobj()
+    try:
+        raw = inflate.decompress(packed, expected + 1)
+    except zlib.error:
+        raise DictionaryError("descriptors.data: not a zlib stream (a damaged or edited file?)") from None
+    size = f"{n} × {dim} float16 need {expected} bytes"
+    if len(raw) > expected or inflate.unused_data:
+        raise DictionaryError(f"descriptors.data: holds more than {size}")
+    if not inflate.eof:
+        raise DictionaryError("descriptors.data: the zlib stream ends early (truncated)")
+    if len(raw) != expected:
+        raise DictionaryError(f"descriptors.data: holds {len(raw)} bytes, but {size}")
+    if hashlib.sha256(raw).hexdigest() != block["sha256"]:
+        raise DictionaryError("descriptors.sha256: not the hash of the descriptors' bytes (a damaged or edited "
+                              "file): copy it again, or rebuild it with kr-map")
+    return np.frombuffer(raw, DESCRIPTOR_DTYPE).reshape(n, dim)
 
 
 _TYPES = {"null": "null", "boolean": "a boolean", "integer": "an integer", "number": "a number", "string": "a string",

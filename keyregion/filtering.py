@@ -115,7 +115,8 @@ class FilterState:
 
     Position, velocity, sigma and heading are None with `nofix`: no honest estimate exists.
     `sigma_m` is sqrt of the mean of the e and n position variances, i.e. the 1-sigma per axis
-    in the same sense as `Measurement.sigma_m`. `innovation_m` is the distance (metres) of this
+    in the same sense as `Measurement.sigma_m`; `speed_sigma_mps` the same for the velocity (what an
+    autopilot takes as GPS speed accuracy). `innovation_m` is the distance (metres) of this
     step's measurement to the prediction, whether accepted or not; None without a measurement
     or when the measurement started the track. `heading_deg` is the last accepted heading.
     """
@@ -130,6 +131,7 @@ class FilterState:
     sigma_m: float | None = None
     innovation_m: float | None = None
     heading_deg: float | None = None
+    speed_sigma_mps: float | None = None
 
     def to_track_point(self, frame: int, local: LocalFrame, alt_m: float | None = None, matches: int = 0,
                        inliers: int = 0) -> TrackPoint:
@@ -139,7 +141,7 @@ class FilterState:
         lat, lon = local.to_latlon(self.e, self.n)
         return TrackPoint(frame, self.time_s, self.status, lat=lat, lon=lon, alt_m=alt_m,
                           heading_deg=self.heading_deg, matches=matches, inliers=inliers,
-                          sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn)
+                          sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn, speed_sigma_mps=self.speed_sigma_mps)
 
 
 class TrackFilter:
@@ -246,5 +248,5 @@ class TrackFilter:
         x, p = self._kf.x, self._kf.P
         return FilterState(time_s, status, accepted, e=float(x[0]), n=float(x[1]), ve=float(x[2]), vn=float(x[3]),
                            sigma_m=math.sqrt((p[0, 0] + p[1, 1]) / 2.0), innovation_m=innovation,
-                           heading_deg=self._heading)
+                           heading_deg=self._heading, speed_sigma_mps=math.sqrt((p[2, 2] + p[3, 3]) / 2.0))
 

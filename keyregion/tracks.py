@@ -33,6 +33,8 @@ class TrackPoint:
 
     `sigma_m` is the 1-sigma horizontal position uncertainty from the filter covariance;
     `ve_mps`/`vn_mps` the estimated velocity east/north; `error_m` is filled only against truth.
+    `speed_sigma_mps` is the 1-sigma per axis of that velocity (the autopilot's GPS speed
+    accuracy); it is not a track CSV column, so a track read back from CSV has None.
     """
 
     frame: int
@@ -48,6 +50,7 @@ class TrackPoint:
     sigma_m: float | None = None
     ve_mps: float | None = None
     vn_mps: float | None = None
+    speed_sigma_mps: float | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:

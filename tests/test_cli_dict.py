@@ -1,4 +1,4 @@
-"""kr-dict through its command line: info (with a picture), validate, merge, and bad files."""
+"""kr-dict through its command line: info (with a picture), validate, merge, convert, and bad files."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from keyregion.cli.dict import main
 
 from keyregion.dictionary import IdentityDictionary
 from keyregion.geo import write_geotiff
-from tests.test_dictionary import ORIGIN, fake_encoder, make_dictionary, second_flight
+from tests.test_dictionary import ORIGIN, fake_encoder, half_ulp, make_dictionary, second_flight
 
 
 def run(argv, capsys):
@@ -44,8 +44,8 @@ def test_info_summarises_and_writes_a_png_of_the_identities(saved, tmp_path, cap
     assert code == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert {"identities", "detections", "avg_detections", "descriptor_dim", "encoder", "area_m2", "bytes",
-            "bytes_per_identity", "bytes_per_detection", "flights", "frames", "png"} <= set(summary)
-    assert (summary["identities"], summary["detections"], summary["flights"]) == (5, 15, 1)
+            "bytes_per_identity", "bytes_per_detection", "flights", "frames", "png", "version"} <= set(summary)
+    assert (summary["identities"], summary["detections"], summary["flights"], summary["version"]) == (5, 15, 1, 2)
     assert (tmp_path / "ids.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "ids.png").stat().st_size > 5000
     assert "5 identities, 15 detections" in err
@@ -72,24 +72,70 @@ def test_validate_says_valid(saved, capsys):
                                                         "detections": 15}
 
 
-def test_validate_names_the_first_problem_in_one_line_and_exits_2(saved, capsys):
-    doc = json.loads(saved.read_text())
+def cut_descriptor(doc):
     doc["identities"][3]["detections"][0]["descriptor"] = doc["identities"][3]["detections"][0]["descriptor"][:11]
-    saved.write_text(json.dumps(doc))
-    code, out, err = run(["validate", saved, "--json"], capsys)
+
+
+def wrong_hash(doc):
+    doc["descriptors"]["sha256"] = "0" * 64
+
+
+@pytest.mark.parametrize("version, spoil, message", [
+    (1, cut_descriptor, "identities[3].detections[0].descriptor: 11 numbers, expected 16"),
+    (2, wrong_hash, "descriptors.sha256: not the hash of the descriptors' bytes"),
+])
+def test_validate_names_the_first_problem_in_one_line_and_exits_2(version, spoil, message, tmp_path, capsys):
+    path = make_dictionary().save(tmp_path / "d.json", version=version)
+    doc = json.loads(path.read_text())
+    spoil(doc)
+    path.write_text(json.dumps(doc))
+    code, out, err = run(["validate", path, "--json"], capsys)
     line = one_line(err)
     assert code == 2 and line.startswith("kr-dict: error: ")
-    assert f"{saved}: identities[3].detections[0].descriptor: 11 numbers, expected 16" in line
+    assert f"{path}: {message}" in line
     assert json.loads(out.strip().splitlines()[-1])["valid"] is False
 
 
+def test_convert_writes_a_version_1_file_as_version_2_with_the_same_identities(tmp_path, capsys):
+    old = make_dictionary().save(tmp_path / "v1.json", version=1)
+    code, _, err = run(["info", old], capsys)
+    assert code == 0 and "format version 1 (kr-dict convert writes version 2" in err
+    code, out, err = run(["convert", old, "-o", tmp_path / "v2.json", "--json"], capsys)
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    new = IdentityDictionary.load(tmp_path / "v2.json")
+    assert (summary["from_version"], summary["version"], new.file_version) == (1, 2, 2)
+    assert (summary["bytes_in"], summary["bytes"]) == (old.stat().st_size, (tmp_path / "v2.json").stat().st_size)
+    assert summary["identities"] == 5 and "→" in one_line(err)
+    before = IdentityDictionary.load(old)
+    assert [i.to_json()["corners"] for i in new.identities] == [i.to_json()["corners"] for i in before.identities]
+    vectors, owners = new.descriptors()
+    assert (np.abs(vectors - before.descriptors()[0]) <= half_ulp(vectors, 2)).all()
+    assert owners.tolist() == before.descriptors()[1].tolist()
+
+
+def test_convert_writes_version_1_for_older_keyregions_on_request(saved, tmp_path, capsys):
+    code, _, err = run(["convert", saved, "-o", tmp_path / "v1.json", "--format-version", "1"], capsys)
+    assert code == 0, err
+    doc = json.loads((tmp_path / "v1.json").read_text())
+    assert doc["version"] == 1 and "descriptors" not in doc
+    assert len(doc["identities"][0]["detections"][0]["descriptor"]) == 16
+
+
+def test_convert_refuses_an_unknown_version_and_an_existing_output(saved, tmp_path, capsys):
+    code, _, err = run(["convert", saved, "-o", tmp_path / "out.json", "--format-version", "3"], capsys)
+    assert code == 2 and "--format-version" in one_line(err) and not (tmp_path / "out.json").exists()
+    code, _, err = run(["convert", saved, "-o", saved], capsys)
+    assert code == 2 and "already exists" in one_line(err)
+
+
 @pytest.mark.parametrize("kind, message", [("truncated", "truncated"), ("pickle", "pickle, not JSON")])
-@pytest.mark.parametrize("command", ["validate", "info"])
+@pytest.mark.parametrize("command", ["validate", "info", "convert"])
 def test_a_truncated_or_pickled_file_is_refused_with_exit_2(kind, message, command, saved, tmp_path, capsys):
     data = saved.read_bytes()
     bad = tmp_path / "bad.json"
     bad.write_bytes(data[: len(data) * 2 // 3] if kind == "truncated" else pickle.dumps(json.loads(data)))
-    code, out, err = run([command, bad], capsys)
+    code, out, err = run([command, bad, *(["-o", tmp_path / "out.json"] if command == "convert" else [])], capsys)
     assert code == 2 and message in one_line(err) and out == ""
 
 

@@ -193,7 +193,7 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
         sock.settimeout(0.5)
         port = sock.getsockname()[1]
         code, _, err = run(kr_locate, locate_args(locate_flight_folder, kr_mapped[2], tmp_path / "track.csv",
-                                                  "--mavlink", f"udpout:127.0.0.1:{port}"))
+                                                  "--mavlink", f"udpout:127.0.0.1:{port}", "--mavlink-profile", "both"))
         assert code == 0, err
         datagrams = []
         for _ in range(2000):  # bounded: the bridge is closed, what it sent is queued here
@@ -203,9 +203,12 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
                 break
     assert datagrams and all(d[0] == 0xFD for d in datagrams)
     parser = mav2.MAVLink(None)
-    names = {msg.get_type() for d in datagrams for msg in (parser.parse_buffer(d) or [])}
+    msgs = [msg for d in datagrams for msg in (parser.parse_buffer(d) or [])]
     assert kr_located[0]["locked_frames"] > 0  # so the stream must carry positions
-    assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= names
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "GPS_INPUT"} <= {msg.get_type() for msg in msgs}
+    fixes = [m for m in msgs if m.get_type() == "GPS_INPUT" and m.fix_type == mav2.GPS_FIX_TYPE_3D_FIX]
+    assert fixes and all(m.ignore_flags & mav2.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY == 0 for m in fixes), \
+        "the filter's velocity sigma reaches the autopilot as speed accuracy"
 
 
 @pytest.mark.parametrize("args, message", [
@@ -214,6 +217,10 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     (["{missing}", "-o", "{out}", "--dictionary", "{dictionary}"], "not a flight folder"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--prob-threshold", "0"], "prob-threshold"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udp:nowhere"], "MAVLink URL"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udpout:127.0.0.1:9",
+      "--mavlink-rate", "0"], "MAVLink rate"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udpout:127.0.0.1:9",
+      "--mavlink-vision"], "profile autopilot or both"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--fallback", "sift"], "pass --map"),
 ])
 def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):

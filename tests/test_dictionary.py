@@ -1,15 +1,21 @@
-"""The identity dictionary: JSON round trip, validation, loading bad files, atomic saves, merging."""
+"""The identity dictionary: JSON round trip (format versions 1 and 2), validation, loading bad files,
+atomic saves, merging."""
 
 from __future__ import annotations
 
+import base64
 import copy
+import hashlib
 import json
 import math
 import pickle
+import zlib
 
 import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
+
+from dataclasses import replace
 
 from keyregion.dictionary import (
     DetectionRecord,
@@ -71,29 +77,108 @@ def make_dictionary(positions=((0, 0), (6, 0), (12, 0), (18, 0), (24, 0)), n_det
 # -- round trip ---------------------------------------------------------------------------------
 
 
-def test_save_then_load_round_trips_exactly(tmp_path):
+def half_ulp(x: np.ndarray, version: int) -> np.ndarray:
+    """How far a stored descriptor number may be from the original: half the last decimal kept (version 1),
+    or half a float16 step (version 2, 11 significant bits; subnormal below 2^-14), plus float32's rounding."""
+    if version == 1:
+        return np.full(x.shape, 5e-7 + 1e-7)
+    return np.maximum(np.abs(x), 2.0 ** -14) * 2.0 ** -11 + 1e-9
+
+
+def decode_block(block: dict) -> np.ndarray:
+    """Version 2's descriptors as the format describes them, read here without keyregion's reader."""
+    raw = zlib.decompress(base64.b64decode(block["data"]))
+    assert hashlib.sha256(raw).hexdigest() == block["sha256"] and block["dtype"] == "<f2"
+    return np.frombuffer(raw, "<f2").reshape(block["shape"])
+
+
+def encode_block(rows: np.ndarray) -> dict:
+    """`decode_block` the other way: a block with its shape and hash right, whatever the rows hold."""
+    raw = np.asarray(rows, "<f2").tobytes()
+    return {"dtype": "<f2", "shape": list(np.shape(rows)), "compression": "zlib",
+            "sha256": hashlib.sha256(raw).hexdigest(), "data": base64.b64encode(zlib.compress(raw)).decode()}
+
+
+@pytest.mark.parametrize("version", [2, 1])
+def test_save_then_load_round_trips_exactly(version, tmp_path):
     d = make_dictionary()
-    d.save(tmp_path / "d.json")
+    d.save(tmp_path / "d.json", version=version)
     loaded = IdentityDictionary.load(tmp_path / "d.json")
-    assert loaded.to_json() == d.to_json()
-    loaded.save(tmp_path / "again.json")
+    assert loaded.file_version == version and d.file_version is None
+    assert loaded.to_json(version) == d.to_json(version)
+    loaded.save(tmp_path / "again.json", version=version)
     assert (tmp_path / "again.json").read_bytes() == (tmp_path / "d.json").read_bytes()
     original, _ = d.descriptors()
     restored, _ = loaded.descriptors()
-    # at most half the last decimal kept, plus float32's own rounding
-    assert restored.dtype == np.float32 and np.abs(restored - original).max() <= 5e-7 + 1e-7
+    assert restored.dtype == np.float32 and (np.abs(restored - original) <= half_ulp(original, version)).all()
     assert loaded.identities[2].corners_latlon.shape == (4, 2) and loaded.descriptor_dim == DIM
 
 
-def test_saved_file_is_plain_json_one_line_per_identity(tmp_path):
+def test_saved_file_is_plain_json_one_line_per_identity_and_descriptors_last(tmp_path):
     d = make_dictionary()
     d.save(tmp_path / "d.json")
     text = (tmp_path / "d.json").read_text()
     doc = json.loads(text)
-    assert doc["format"] == "keyregion-identity-dictionary" and doc["version"] == 1
-    assert sum(line.startswith('{"id":') for line in text.splitlines()) == len(d.identities)
-    assert doc["identities"][0]["detections"][0]["flight"] == 0
+    assert doc["format"] == "keyregion-identity-dictionary" and doc["version"] == 2
+    lines = text.splitlines()
+    assert sum(line.startswith('{"id":') for line in lines) == len(d.identities)
+    assert lines[-1].startswith('"descriptors":{') and len(lines) == 1 + 8 + 1 + len(d.identities) + 2
+    first = doc["identities"][0]["detections"][0]
+    assert "flight" not in first and first["descriptor"] == 0   # flight 0 is the default
     assert doc["created"].endswith("Z")
+
+
+def test_version_2_keeps_the_descriptors_as_one_float16_array_in_file_order(tmp_path):
+    d = make_dictionary(n_detections=2)
+    d.identities[1] = replace(d.identities[1], detections=[replace(d.identities[1].detections[0], descriptor=None),
+                                                           d.identities[1].detections[1]])
+    doc = d.to_json()
+    rows = [det["descriptor"] for i in doc["identities"] for det in i["detections"] if "descriptor" in det]
+    assert rows == list(range(9)) and "descriptor" not in doc["identities"][1]["detections"][0]
+    stored = decode_block(doc["descriptors"])
+    assert stored.shape == (9, DIM) and doc["descriptors"]["compression"] == "zlib"
+    assert np.array_equal(stored, d.descriptors()[0].astype(np.float16))
+
+
+def test_a_version_1_file_loads_and_saves_as_version_2_with_the_same_identities(tmp_path):
+    d = make_dictionary()
+    d.save(tmp_path / "v1.json", version=1)
+    old = IdentityDictionary.load(tmp_path / "v1.json")
+    old.save(tmp_path / "v2.json")
+    new = IdentityDictionary.load(tmp_path / "v2.json")
+    assert (old.file_version, new.file_version) == (1, 2)
+    assert old.summary()["version"] == 1 and new.summary()["version"] == 2
+
+    def without_descriptors(doc):
+        return [{**i, "detections": [{k: v for k, v in det.items() if k != "descriptor"} for det in i["detections"]]}
+                for i in doc["identities"]]
+
+    assert without_descriptors(new.to_json()) == without_descriptors(d.to_json())
+    before, _ = old.descriptors()
+    assert np.array_equal(new.descriptors()[0], before.astype(np.float16).astype(np.float32))
+
+
+def test_version_2_is_under_40_percent_of_version_1_for_realistic_descriptors(tmp_path):
+    """960 numbers, about half of them 0 (soft word histograms), 4 encoded views per car."""
+    rng = np.random.default_rng(0)
+
+    def sparse_unit() -> np.ndarray:
+        x = rng.gamma(0.3, size=960).astype(np.float32) * (rng.random(960) < 0.5)
+        return x / np.linalg.norm(x)
+
+    identities = [car(k, 6 * k, 0, n_detections=4) for k in range(20)]
+    identities = [replace(i, detections=[replace(det, descriptor=sparse_unit()) for det in i.detections])
+                  for i in identities]
+    d = IdentityDictionary(source(), {"name": "builtin"}, {"method": "ground-iou", "iou_threshold": 0.8},
+                           fake_encoder(), identities)
+    sizes = {v: d.save(tmp_path / f"v{v}.json", version=v).stat().st_size for v in (1, 2)}
+    assert sizes[2] < 0.4 * sizes[1]
+
+
+def test_save_refuses_a_format_version_it_does_not_write(tmp_path):
+    with pytest.raises(DictionaryError, match="format version 3: this keyregion writes 1 or 2"):
+        make_dictionary().save(tmp_path / "d.json", version=3)
+    assert not (tmp_path / "d.json").exists()
 
 
 def test_descriptors_are_one_row_per_detection_with_their_identity_index():
@@ -136,7 +221,7 @@ def test_a_real_fitted_omni_modeler_state_encodes_the_same_after_the_file(tmp_pa
     again = restored.transform(crops)
     assert np.allclose(again, sentences, atol=1e-5)
     stored, _ = loaded.descriptors()
-    assert stored.shape == (6, sentences.shape[1]) and np.allclose(stored, again, atol=1e-5)
+    assert stored.shape == (6, sentences.shape[1]) and (np.abs(stored - again) <= half_ulp(again, 2) + 1e-5).all()
 
 
 def test_rectangle_has_the_metric_size_and_its_long_axis_at_the_heading():
@@ -193,14 +278,12 @@ def half_norm(doc):
     d["descriptor"] = [v / 2 for v in d["descriptor"]]
 
 
-def list_document(doc):
-    doc.clear()
-
-
-PROBLEMS = [
+PROBLEMS = [   # of both versions
     (set_at("format", "keyregion-detections"), "not a keyregion identity dictionary"),
-    (set_at("version", 2), "version: 2 is newer than this keyregion reads (1)"),
-    (set_at("version", 0), "version: the number 0, expected 1"),
+    (set_at("version", 3), "version: 3 is newer than this keyregion reads (2)"),
+    (set_at("version", 0), "version: the number 0, expected 1 or 2"),
+    (set_at("version", True), "version: a boolean, expected 1 or 2"),
+    (lambda doc: doc.pop("version"), "missing key 'version'"),
     (lambda doc: doc.pop("identities"), "missing key 'identities'"),
     (set_at("created", "yesterday"), "created: the string 'yesterday' is not in the expected form"),
     (set_at("source.georef", "gps"), "source.georef: the string 'gps', expected one of keypoints, telemetry"),
@@ -230,6 +313,10 @@ PROBLEMS = [
     (set_at("identities[4].detections[0].flight", 1),
      "identities[4].detections[0].flight: 1, but the dictionary has 1 flight(s)"),
     (same_frame_twice, "identities[1].detections[1].frame: frame 0 is also detections[0]'s"),
+    (set_at("descriptor_dim", 0), "descriptor_dim: 0 is out of range (must be ≥ 1)"),
+]
+
+VERSION_1_PROBLEMS = [
     (set_at("identities[3].detections[0].descriptor", [0.25] * 16 + [0.0]),
      f"identities[3].detections[0].descriptor: 17 numbers, expected {DIM}"),
     (set_at("identities[1].detections[2].descriptor[5]", "x"),
@@ -237,13 +324,67 @@ PROBLEMS = [
     (set_at("identities[0].detections[1].descriptor[3]", float("inf")),
      "identities[0].detections[1].descriptor[3]: inf is not a finite number"),
     (half_norm, "identities[0].detections[2].descriptor: norm 0.5, expected 1"),
-    (set_at("descriptor_dim", 0), "descriptor_dim: 0 is out of range (must be ≥ 1)"),
+    (set_at("identities[0].detections[0].descriptor", 0), "identities[0].detections[0].descriptor: the number 0, "
+                                                          "expected a list"),
 ]
 
 
-@pytest.mark.parametrize("mutate, message", PROBLEMS, ids=[m for _, m in PROBLEMS])
-def test_validate_names_the_first_problem_and_where_it_is(mutate, message):
-    doc = make_dictionary().to_json()
+def rows_changed(change):
+    """A mutation of version 2's descriptors that keeps the block well formed (shape and hash right)."""
+    def mutate(doc):
+        rows = decode_block(doc["descriptors"]).copy()
+        change(rows)
+        doc["descriptors"] = encode_block(rows)
+    return mutate
+
+
+def packed(make_bytes):
+    """A mutation of the block's data: `make_bytes(raw array bytes)` → what goes into base64; hash kept right."""
+    def mutate(doc):
+        raw = decode_block(doc["descriptors"]).tobytes()
+        doc["descriptors"]["data"] = base64.b64encode(make_bytes(raw)).decode()
+    return mutate
+
+
+def halve(rows):
+    rows[2] /= 2   # identities[0].detections[2]: rows follow the encoded detections in file order
+
+
+def infinite(rows):
+    rows[4, 3] = np.inf
+
+
+VERSION_2_PROBLEMS = [
+    (rows_changed(halve), "identities[0].detections[2].descriptor: norm 0.5, expected 1"),
+    (rows_changed(infinite), "identities[1].detections[1].descriptor[3]: inf is not a finite number"),
+    (lambda doc: doc.pop("descriptors"), "missing key 'descriptors'"),
+    (set_at("descriptors.dtype", "<f4"), "descriptors.dtype: the string '<f4', expected '<f2'"),
+    (set_at("descriptors.compression", "none"), "descriptors.compression: the string 'none', expected 'zlib'"),
+    (set_at("descriptors.shape", [14, DIM]), f"descriptors.shape: [14, {DIM}], expected [15, {DIM}]"),
+    (set_at("descriptors.shape", [15, DIM + 1]), f"descriptors.shape: [15, {DIM + 1}], expected [15, {DIM}]"),
+    (set_at("descriptors.sha256", "0" * 64), "descriptors.sha256: not the hash of the descriptors' bytes"),
+    (set_at("identities[1].detections[0].descriptor", 7),
+     "identities[1].detections[0].descriptor: row 7, expected 3 (the encoded detections take the rows"),
+    (set_at("identities[0].detections[0].descriptor", [0.25] * DIM),
+     f"identities[0].detections[0].descriptor: a list of {DIM}, expected an integer"),
+    (set_at("descriptors.data", "not*base64"), "descriptors.data: not base64"),
+    (set_at("descriptors.data", "é"), "descriptors.data: not base64"),
+    (packed(lambda raw: raw), "descriptors.data: not a zlib stream"),
+    (packed(lambda raw: zlib.compress(raw)[:-8]), "descriptors.data: the zlib stream ends early (truncated)"),
+    (packed(lambda raw: zlib.compress(raw + bytes(32))), f"descriptors.data: holds more than 15 × {DIM} float16 need"),
+    (packed(lambda raw: zlib.compress(raw) + b"junk"), "descriptors.data: holds more than"),
+    (packed(lambda raw: zlib.compress(raw[:-32])), f"descriptors.data: holds 448 bytes, but 15 × {DIM} float16 need "
+                                                   "480 bytes"),
+    (packed(lambda raw: zlib.compress(raw[:-1] + b"\x01")), "descriptors.sha256: not the hash"),
+]
+
+CASES = ([(2, *p) for p in PROBLEMS] + [(1, *p) for p in PROBLEMS] + [(1, *p) for p in VERSION_1_PROBLEMS]
+         + [(2, *p) for p in VERSION_2_PROBLEMS])
+
+
+@pytest.mark.parametrize("version, mutate, message", CASES, ids=[f"v{v}: {m}" for v, _, m in CASES])
+def test_validate_names_the_first_problem_and_where_it_is(version, mutate, message):
+    doc = make_dictionary().to_json(version)
     validate(copy.deepcopy(doc))  # the untouched document is valid
     mutate(doc)
     with pytest.raises(DictionaryError) as info:
@@ -265,15 +406,20 @@ def test_from_json_refuses_an_invalid_document():
         IdentityDictionary.from_json(doc)
 
 
-def test_published_schema_is_draft_2020_12_and_types_descriptor_numbers_too():
+def test_published_schema_is_draft_2020_12_and_types_descriptors_by_version():
     Draft202012Validator.check_schema(schema())
     full = Draft202012Validator(schema())
-    doc = make_dictionary().to_json()
-    assert not list(full.iter_errors(doc))
-    doc["identities"][0]["detections"][0]["descriptor"][0] = True
-    assert list(full.iter_errors(doc))
+    old, new = make_dictionary().to_json(1), make_dictionary().to_json(2)
+    assert not list(full.iter_errors(old)) and not list(full.iter_errors(new))
+    old["identities"][0]["detections"][0]["descriptor"][0] = True
+    assert list(full.iter_errors(old))
     with pytest.raises(DictionaryError, match=r"descriptor\[0\]: a boolean, expected a number"):
-        validate(doc)
+        validate(old)
+    new["identities"][0]["detections"][0]["descriptor"] = 0.5
+    assert list(full.iter_errors(new))
+    without_block = make_dictionary().to_json(2)
+    del without_block["descriptors"]
+    assert list(full.iter_errors(without_block))
 
 
 # -- loading files ----------------------------------------------------------------------------------

@@ -182,6 +182,17 @@ def test_state_becomes_a_track_point_in_wgs84():
     assert empty.status == "nofix" and empty.lat is None
 
 
+def test_velocity_sigma_starts_at_its_prior_and_shrinks_with_fixes():
+    """The track point's speed sigma is the filter's velocity covariance (GPS speed accuracy downstream)."""
+    f, local = TrackFilter(), LocalFrame(40.0, -83.0)
+    sigmas = [f.step(float(t), Measurement(10.0 * t, 0.0, 1.5)).to_track_point(t, local).speed_sigma_mps
+              for t in range(10)]
+    assert sigmas[0] == pytest.approx(FilterConfig().init_velocity_sigma_mps)
+    assert all(a > b for a, b in zip(sigmas[:3], sigmas[1:4])) and sigmas[-1] < 2.5
+    coasting = f.step(12.0, None)
+    assert coasting.status == "coast" and coasting.speed_sigma_mps > sigmas[-1]
+
+
 def _locked(seconds: int = 15, config: FilterConfig | None = None) -> TrackFilter:
     f = TrackFilter(config)
     for t in range(seconds):

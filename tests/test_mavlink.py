@@ -1,4 +1,5 @@
-"""MAVLink 2 output: wire format, leak-freedom, field values, and an independent client (MAVSDK).
+"""MAVLink 2 output: wire format, leak-freedom, field values, the live stream's rate and predictions,
+and an independent client (MAVSDK). What was sent is decoded with pymavlink's own parser.
 
 Loopback only, bounded in packets and seconds; every receiver has a timeout.
 """
@@ -6,21 +7,28 @@ Loopback only, bounded in packets and seconds; every receiver has a timeout.
 from __future__ import annotations
 
 import json
+import math
 import socket
 import time
+from datetime import datetime, timezone
 
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
 from keyregion.errors import InputError
+from keyregion.filtering import FilterConfig
 from keyregion.geo import LocalFrame, ground_distance_m
 from keyregion.mavlink import (
     DEFAULT_URL,
+    NOMINAL_UERE_M,
     Endpoint,
+    Estimate,
     MavlinkBridge,
     MavlinkConfig,
     Pacer,
     decode_gps_input,
+    gps_input_ignore_flags,
+    gps_week_time,
     parse_url,
 )
 from keyregion.tracks import TrackPoint
@@ -29,10 +37,15 @@ TRUTH_ORIGIN = LocalFrame(48.1500, 11.6000)
 DT = 0.1
 
 
-def _point(frame: int, status: str, east: float, *, sigma: float = 2.0) -> TrackPoint:
+ROLLOVER_UTC = datetime(2019, 4, 6, 23, 59, 42, tzinfo=timezone.utc)
+"""GPS week 2048 began here (the second 10-bit week rollover; GPS was 18 s ahead of UTC)."""
+
+
+def _point(frame: int, status: str, east: float, *, sigma: float = 2.0, time_s: float | None = None,
+           alt: float | None = 60.0) -> TrackPoint:
     lat, lon = TRUTH_ORIGIN.to_latlon(east, 5.0)
-    return TrackPoint(frame, frame * DT, status, lat=lat, lon=lon, alt_m=60.0, heading_deg=90.0,
-                      sigma_m=sigma, ve_mps=10.0, vn_mps=0.0)
+    return TrackPoint(frame, frame * DT if time_s is None else time_s, status, lat=lat, lon=lon, alt_m=alt,
+                      heading_deg=90.0, sigma_m=sigma, ve_mps=10.0, vn_mps=0.0, speed_sigma_mps=0.8)
 
 
 # Frames 0 and 1 carry a position that must never go out (a careless caller passing the truth
@@ -75,6 +88,13 @@ def _datagrams(sock: socket.socket, limit: int = 500) -> list[bytes]:
     return out
 
 
+def _parse(packets: list[bytes]) -> list:
+    parser = mav2.MAVLink(None)
+    msgs = [m for pkt in packets for m in parser.parse_buffer(pkt) or []]
+    assert msgs and all(m.get_type() != "BAD_DATA" for m in msgs)
+    return msgs
+
+
 def _capture(config: MavlinkConfig, track: list[TrackPoint] = TRACK) -> tuple[list[bytes], list]:
     """Feed `track` to a bridge aimed at a raw UDP socket; the datagrams and pymavlink's parse of them."""
     with _receiver() as sock:
@@ -82,15 +102,13 @@ def _capture(config: MavlinkConfig, track: list[TrackPoint] = TRACK) -> tuple[li
             for point in track:
                 bridge.send(point)
         packets = _datagrams(sock)
-    parser = mav2.MAVLink(None)
-    msgs = [m for pkt in packets for m in parser.parse_buffer(pkt) or []]
-    assert msgs and all(m.get_type() != "BAD_DATA" for m in msgs)
-    return packets, msgs
+    return packets, _parse(packets)
 
 
 def _has_position(msg) -> bool:
     kind = msg.get_type()
-    if kind in ("GLOBAL_POSITION_INT", "GPS_RAW_INT", "GPS_INPUT", "GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+    if kind in ("GLOBAL_POSITION_INT", "GPS_RAW_INT", "GPS_INPUT", "GPS_GLOBAL_ORIGIN", "HOME_POSITION",
+                "SET_GPS_GLOBAL_ORIGIN"):
         lat = getattr(msg, "lat", getattr(msg, "latitude", 0))
         lon = getattr(msg, "lon", getattr(msg, "longitude", 0))
         return (lat, lon) != (0, 0)
@@ -105,7 +123,7 @@ def _time_ms(msg) -> int:
 
 @pytest.mark.parametrize("profile", ["gcs", "autopilot", "both"])
 def test_stream_is_mavlink2_and_leak_free(profile):
-    packets, msgs = _capture(MavlinkConfig(profile=profile, vision_position=True))
+    packets, msgs = _capture(MavlinkConfig(profile=profile, vision_position=profile != "gcs"))
     assert all(pkt[0] == 0xFD for pkt in packets), "every frame must be MAVLink 2 (0xFD)"
 
     first = next(i for i, m in enumerate(msgs) if _has_position(m))
@@ -119,7 +137,8 @@ def test_stream_is_mavlink2_and_leak_free(profile):
     heartbeats = [m for m in msgs if m.get_type() == "HEARTBEAT"]
     assert heartbeats and {m.get_srcComponent() for m in heartbeats} == {1 if profile != "autopilot" else 191}
     if profile == "autopilot":
-        assert {m.get_type() for m in msgs} == {"HEARTBEAT", "GPS_INPUT", "VISION_POSITION_ESTIMATE"}
+        assert {m.get_type() for m in msgs} == {"HEARTBEAT", "GPS_INPUT", "VISION_POSITION_ESTIMATE",
+                                                "SET_GPS_GLOBAL_ORIGIN"}
         assert heartbeats[0].type == mav2.MAV_TYPE_ONBOARD_CONTROLLER
     else:
         assert heartbeats[0].type == mav2.MAV_TYPE_QUADROTOR
@@ -159,14 +178,14 @@ def test_gps_input_lock_then_coast_degrades_honestly():
     locked, coasting, lost = gps[300], gps[500], gps[600]
 
     assert locked["fix_type"] == mav2.GPS_FIX_TYPE_3D_FIX
-    assert locked["horiz_accuracy_m"] == pytest.approx(1.5) and locked["hdop"] == pytest.approx(1.5)
+    assert locked["horiz_accuracy_m"] == pytest.approx(1.5) and locked["hdop"] == pytest.approx(1.5 / NOMINAL_UERE_M)
     assert locked["yaw_deg"] == pytest.approx(90.0)
-    assert (locked["ve_mps"], locked["vn_mps"]) == (pytest.approx(10.0), pytest.approx(0.0))
+    assert (locked["ve_mps"], locked["vn_mps"], locked["vd_mps"]) == (pytest.approx(10.0), 0.0, 0.0)
     assert locked["alt_msl_m"] == pytest.approx(60.0) and locked["satellites"] == 10
-    assert locked["vd_mps"] is None and locked["vert_accuracy_m"] is None and locked["speed_accuracy_mps"] is None
+    assert locked["vert_accuracy_m"] == pytest.approx(1.5) and locked["speed_accuracy_mps"] == pytest.approx(0.8)
 
     assert coasting["fix_type"] == mav2.GPS_FIX_TYPE_2D_FIX
-    assert coasting["horiz_accuracy_m"] == pytest.approx(7.0) and coasting["hdop"] == pytest.approx(7.0)
+    assert coasting["horiz_accuracy_m"] == pytest.approx(7.0) and coasting["hdop"] == pytest.approx(3.5)
     assert locked["horiz_accuracy_m"] < gps[400]["horiz_accuracy_m"] < coasting["horiz_accuracy_m"]
     assert coasting["yaw_deg"] is None, "a coasting heading is a prediction, not a yaw measurement"
 
@@ -225,8 +244,9 @@ def test_heartbeat_keeps_its_rate_without_frames_and_stops_on_close():
         assert 4 <= got.count("HEARTBEAT") <= 8 and got.count("SYS_STATUS") == got.count("HEARTBEAT")
         time.sleep(0.3)
         assert _datagrams(sock) == []
-    with pytest.raises(RuntimeError):
-        bridge.send(TRACK[2])
+    for call in (bridge.send, bridge.update):
+        with pytest.raises(RuntimeError):
+            call(TRACK[2])
 
 
 def test_udpin_and_tcpin_answer_once_the_peer_speaks():
@@ -270,9 +290,12 @@ def test_config_checks_and_component_defaults():
     assert MavlinkConfig().component_id == 1
     assert MavlinkConfig(profile="autopilot").component_id == mav2.MAV_COMP_ID_ONBOARD_COMPUTER
     assert MavlinkConfig(profile="autopilot", component_id=1).component_id == 1
-    for bad in ({"profile": "qgc"}, {"system_id": 0}, {"heartbeat_hz": 0.0}, {"satellites": 300}):
-        with pytest.raises(InputError):
+    for bad in ({"profile": "qgc"}, {"system_id": 0}, {"heartbeat_hz": 0.0}, {"satellites": 300},
+                {"rate_hz": 0.0}, {"rate_hz": float("nan")}, {"rate_hz": 100.0}, {"home_period_s": -1.0},
+                {"lock_hold_s": float("inf")}, {"start_utc": datetime(2026, 1, 1)}, {"vision_position": True}):
+        with pytest.raises(InputError) as err:
             MavlinkConfig(**bad)
+        assert "\n" not in str(err.value)
 
 
 def test_mavlink1_link_is_refused(monkeypatch):
@@ -330,3 +353,156 @@ def test_pacer_really_sleeps_briefly():
     for t in (0.0, 0.05, 0.1):
         pacer.wait(t)
     assert 0.09 <= time.monotonic() - start < 0.5
+
+
+# -- GPS_INPUT field by field ----------------------------------------------------------------
+
+
+def test_gps_week_time_counts_from_the_gps_epoch_with_leap_seconds():
+    assert gps_week_time(ROLLOVER_UTC) == (2048, 0)
+    assert gps_week_time(datetime(2019, 4, 6, 23, 59, 43, 250000, tzinfo=timezone.utc)) == (2048, 1250)
+    assert gps_week_time(datetime(2019, 4, 6, 23, 59, 41, tzinfo=timezone.utc)) == (2047, 604_799_000)
+
+
+def test_gps_input_carries_every_field_of_the_filter():
+    config = MavlinkConfig(profile="autopilot", gps_id=2, satellites=12, ground_alt_msl_m=200.0, start_utc=ROLLOVER_UTC)
+    first = _point(1, "lock", 0.0, sigma=1.2, time_s=10.0, alt=60.0)
+    climbing = _point(2, "lock", 5.0, sigma=1.2, time_s=10.5, alt=61.0)  # +1 m in 0.5 s: 2 m/s up
+    _, msgs = _capture(config, [first, climbing])
+    sent = [m for m in msgs if m.get_type() == "GPS_INPUT"][-1]
+    assert sent.ignore_flags == 0, "every field is provided, none may be flagged"
+    assert (sent.time_usec, sent.gps_id, sent.time_week, sent.time_week_ms) == (10_500_000, 2, 2048, 10_500)
+    assert sent.fix_type == mav2.GPS_FIX_TYPE_3D_FIX and sent.satellites_visible == 12
+    assert ground_distance_m(sent.lat / 1e7, sent.lon / 1e7, climbing.lat, climbing.lon) < 0.02
+    assert sent.alt == pytest.approx(261.0)
+    assert (sent.vn, sent.ve, sent.vd) == (pytest.approx(0.0), pytest.approx(10.0), pytest.approx(-2.0))
+    assert (sent.horiz_accuracy, sent.vert_accuracy, sent.speed_accuracy) == (
+        pytest.approx(1.2), pytest.approx(1.2), pytest.approx(0.8))
+    assert sent.hdop == pytest.approx(1.2 / NOMINAL_UERE_M) and sent.vdop == pytest.approx(1.2 / NOMINAL_UERE_M)
+    assert sent.yaw == 9000
+
+
+F = mav2
+
+
+@pytest.mark.parametrize("change, flags", [
+    ({}, 0),
+    ({"alt_agl_m": None}, F.GPS_INPUT_IGNORE_FLAG_ALT | F.GPS_INPUT_IGNORE_FLAG_VDOP
+     | F.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY),
+    ({"sigma_m": None}, F.GPS_INPUT_IGNORE_FLAG_HDOP | F.GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY
+     | F.GPS_INPUT_IGNORE_FLAG_VDOP | F.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY),
+    ({"vd_mps": None}, F.GPS_INPUT_IGNORE_FLAG_VEL_VERT),
+    ({"speed_sigma_mps": None}, F.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY),
+    ({"ve_mps": None}, F.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ | F.GPS_INPUT_IGNORE_FLAG_VEL_VERT
+     | F.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY),
+    ({"status": "nofix"}, 255),
+])
+def test_ignore_flags_name_exactly_the_fields_not_provided(change, flags):
+    full = Estimate(1.0, "lock", 48.15, 11.6, 60.0, 1.5, 0.8, 0.0, 10.0, -0.5, 90.0)
+    assert gps_input_ignore_flags(Estimate(**{**full.__dict__, **change})) == flags
+
+
+def test_prediction_follows_the_filter_model():
+    frame = LocalFrame(48.15, 11.6)
+    now = Estimate(1.0, "lock", 48.15, 11.6, 60.0, 1.5, 0.8, 0.0, 10.0, -2.0, 90.0, yaw_deg=90.0)
+    later = now.predicted(0.5, frame, accel_sigma_mps2=2.0)
+    east, north = frame.to_enu(later.lat, later.lon)
+    assert (east, north) == (pytest.approx(5.0, abs=1e-3), pytest.approx(0.0, abs=1e-3))
+    assert later.time_s == 1.5 and later.alt_agl_m == pytest.approx(61.0)  # 2 m/s up
+    assert later.sigma_m == pytest.approx(math.sqrt(1.5 ** 2 + 0.25 * 0.8 ** 2 + 4.0 * 0.5 ** 4 / 4))
+    assert later.speed_sigma_mps == pytest.approx(math.sqrt(0.8 ** 2 + 4.0 * 0.25))
+    assert later.yaw_deg is None and later.status == "lock"
+
+
+# -- the live stream -------------------------------------------------------------------------
+
+
+def test_live_stream_predicts_at_5_hz_between_1_hz_frames_and_never_leaks():
+    """Frames at 1 Hz: a nofix (carrying a position a careless caller left in), then two locks.
+
+    The filter's coast_s is 0.8 s and a lock holds 0.4 s, so between the locks the stream goes
+    3D (predicted lock), 2D (predicted coast), then no fix, all inside one second; home repeats
+    every 0.5 s. Every check reads the decoded messages' own timestamps, so it is exact whatever
+    the machine's load."""
+    hold, coast, east_speed = 0.4, 0.8, 10.0
+    config = MavlinkConfig(profile="both", vision_position=True, rate_hz=5.0, home_period_s=0.5, lock_hold_s=hold,
+                           start_utc=ROLLOVER_UTC, filter_config=FilterConfig(coast_s=coast))
+    careless = _point(0, "nofix", 0.0, time_s=0.0)
+    locks = [_point(1, "lock", 0.0, sigma=1.0, time_s=1.0), _point(2, "lock", 10.0, sigma=1.0, time_s=2.0)]
+    with _receiver() as sock:
+        with MavlinkBridge(f"udpout:127.0.0.1:{sock.getsockname()[1]}", config) as bridge:
+            start = time.monotonic()
+            for point in (careless, *locks):
+                time.sleep(max(0.0, start + point.time_s - time.monotonic()))
+                bridge.update(point)
+            time.sleep(max(0.0, start + 2.5 - time.monotonic()))
+        packets = _datagrams(sock, limit=2000)
+    msgs = _parse(packets)
+    assert all(pkt[0] == 0xFD for pkt in packets)
+
+    gps = [m for m in msgs if m.get_type() == "GPS_INPUT"]
+    times = [m.time_usec / 1e6 for m in gps]
+    assert times == sorted(times) and len(set(times)) == len(times), "timestamps only go forward"
+    span = times[-1] - times[0]
+    assert span > 2.3 and (len(times) - 1) / span >= 5.0 * 0.98, f"{len(times)} GPS_INPUT over {span:.2f} s"
+    assert max(b - a for a, b in zip(times, times[1:])) < 0.245, "ArduPilot: two gaps over 245 ms = unhealthy GPS"
+    assert {m.time_week for m in gps} == {2048}
+    assert all(abs(m.time_week_ms - m.time_usec / 1000) <= 1 for m in gps)
+
+    # A lock is known from its first report on (sent by update(), the only one with a yaw); a tick
+    # of the thread between the frame's time and that call still speaks of what came before.
+    firsts = [i for i, m in enumerate(gps) if m.yaw != 0]
+    assert len(firsts) == 2 and all(0 <= times[i] - lock.time_s < 0.1 for i, lock in zip(firsts, locks))
+    seen = {1: 0, 2: 0, 3: 0}
+    for i, (m, t) in enumerate(zip(gps, times)):
+        known = [lock for first, lock in zip(firsts, locks) if first <= i]
+        if not known:
+            assert m.fix_type == mav2.GPS_FIX_TYPE_NO_FIX and (m.lat, m.lon) == (0, 0) and m.ignore_flags == 255
+            continue
+        lock = known[-1]
+        age = t - lock.time_s
+        expected = 3 if age <= hold else 2 if age <= coast else 1
+        assert m.fix_type == expected, (t, age)
+        seen[expected] += 1
+        if expected == 1:
+            assert (m.lat, m.lon) == (0, 0)
+            continue
+        east, north = TRUTH_ORIGIN.to_enu(m.lat / 1e7, m.lon / 1e7)
+        lock_east, _ = TRUTH_ORIGIN.to_enu(lock.lat, lock.lon)
+        assert east == pytest.approx(lock_east + east_speed * age, abs=0.05) and north == pytest.approx(5.0, abs=0.05)
+        grown = math.sqrt(1.0 + age ** 2 * 0.8 ** 2 + 4.0 * age ** 4 / 4)
+        assert m.horiz_accuracy == pytest.approx(grown, rel=1e-4)
+        assert m.speed_accuracy == pytest.approx(math.sqrt(0.8 ** 2 + 4.0 * age ** 2), rel=1e-4)
+        assert (m.yaw != 0) == (i in firsts)
+    assert all(seen.values()), seen
+
+    vision = [m for m in msgs if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    assert vision and all(m.usec / 1e6 >= 1.0 for m in vision)
+    accuracy = {m.time_usec: m.horiz_accuracy for m in gps}
+    for m in vision:
+        assert m.covariance[0] == pytest.approx(accuracy[m.usec] ** 2, rel=1e-5), "the same sigma as GPS_INPUT"
+        t = m.usec / 1e6
+        assert (t - (1.0 if t < 2.0 else 2.0)) <= hold, "vision positions only from a fresh lock"
+        assert m.reset_counter == (0 if t < 2.0 else 1), "the second lock starts a new track"
+        assert [i for i, v in enumerate(m.covariance) if v] == [0, 6, 11, 15, 18, 20], "diagonal of the triangle"
+        assert m.covariance[0] == m.covariance[6] == m.covariance[11]
+        assert m.covariance[15] == m.covariance[18] == m.covariance[20] == pytest.approx(math.pi ** 2)
+
+    for kind in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN", "SET_GPS_GLOBAL_ORIGIN"):
+        repeats = [m for m in msgs if m.get_type() == kind]
+        assert len(repeats) >= 3, f"{kind} is repeated for late joiners"
+        lat, lon = (getattr(repeats[0], "latitude"), getattr(repeats[0], "longitude"))
+        assert all((m.latitude, m.longitude) == (lat, lon) for m in repeats)
+        assert ground_distance_m(lat / 1e7, lon / 1e7, locks[0].lat, locks[0].lon) < 0.05
+    first_lock_index = next(i for i, m in enumerate(msgs) if _has_position(m))
+    assert not any(_has_position(m) for m in msgs[:first_lock_index])
+    assert {m.get_type() for m in msgs[:first_lock_index]} <= {"HEARTBEAT", "SYS_STATUS", "GPS_RAW_INT", "GPS_INPUT"}
+    positions = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
+    assert len(positions) >= 5 * 0.9 and all(m.time_boot_ms >= 1000 for m in positions)
+
+
+def test_update_refuses_points_out_of_time_order():
+    with _receiver() as sock, MavlinkBridge(f"udpout:127.0.0.1:{sock.getsockname()[1]}") as bridge:
+        bridge.update(_point(1, "lock", 0.0, time_s=5.0))
+        with pytest.raises(InputError, match="time order"):
+            bridge.update(_point(2, "lock", 1.0, time_s=4.0))

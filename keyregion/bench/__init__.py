@@ -9,6 +9,7 @@ in as an argument, none is guessed from where the package sits.
 - `paper`: the paper's Tables 1–3 on the synthetic setup (full or quick);
 - `real`: the real-data checks, one named entry each, skipped when their data is missing;
 - `reid`: the re-identification benchmark (simulator and uas-columbus);
+- `knn`: identity k-NN at city scale, faiss's inverted lists against exact search, on simulated views;
 - `training`: how the built-in CarNet's weights are made, from simulator renders alone.
 
 The page generator of docs/BENCHMARKS.md is checkout-only and lives in `benchmarks/`.

@@ -89,6 +89,20 @@ def detect(model: DetectionModel, image_rgb: np.ndarray, config: SliceConfig = S
     return sorted(detections, key=lambda d: -d.score)
 
 
+def detect_in_window(model: DetectionModel, image_rgb: np.ndarray, window: tuple[int, int, int, int],
+                     config: SliceConfig = SliceConfig()) -> list[Detection]:
+    """Sliced inference on a window of the frame, boxes in the frame's pixels; a box touching a
+    window edge inside the frame is dropped (its car is cut, and its centre with it)."""
+    x0, y0, x1, y1 = window
+    h, w = image_rgb.shape[:2]
+    found = detect(model, np.ascontiguousarray(image_rgb[y0:y1, x0:x1]), config)
+    lo = (x0 + 1 if x0 > 0 else -np.inf, y0 + 1 if y0 > 0 else -np.inf)
+    hi = (x1 - 1 if x1 < w else np.inf, y1 - 1 if y1 < h else np.inf)
+    shifted = [Detection((a + x0, b + y0, c + x0, d + y0), det.score, det.label)
+               for det in found for a, b, c, d in [det.bbox]]
+    return [d for d in shifted if d.bbox[0] > lo[0] and d.bbox[1] > lo[1] and d.bbox[2] < hi[0] and d.bbox[3] < hi[1]]
+
+
 def detect_images(model: DetectionModel, images: list, config: SliceConfig = SliceConfig(),
                   progress: bool = True) -> dict[str, list[Detection]]:
     """Detections for each image path, keyed by file name, with a progress bar over images."""

@@ -16,11 +16,16 @@ from sahi.models.base import DetectionModel
 from ..errors import InputError
 from .backends import make_detection_model
 from .files import read_detections
-from .sliced import Detection, SliceConfig, detect
+from .sliced import Detection, SliceConfig, detect, detect_in_window
+
+
+Window = tuple[int, int, int, int]
+"""x0, y0, x1, y1 in a frame's pixels: the part of it to detect in."""
 
 
 class ModelDetections:
-    """Sliced SAHI inference on every frame."""
+    """Sliced SAHI inference on every frame, or on a window of it (`slicing` tells the caller
+    how windows line up with slices)."""
 
     needs_image = True
 
@@ -28,8 +33,14 @@ class ModelDetections:
         config.validate()
         self.model, self.config, self.name = model, config, name
 
-    def __call__(self, frame_name: str, image: np.ndarray | None) -> list[Detection]:
-        return detect(self.model, image, self.config)
+    @property
+    def slicing(self) -> SliceConfig:
+        return self.config
+
+    def __call__(self, frame_name: str, image: np.ndarray | None, window: Window | None = None) -> list[Detection]:
+        if window is None:
+            return detect(self.model, image, self.config)
+        return detect_in_window(self.model, image, window, self.config)
 
     def describe(self) -> dict:
         return {"name": self.name, "slicing": self.config.to_json()}
@@ -40,6 +51,7 @@ class FileDetections:
     A frame the file does not list has no detections."""
 
     needs_image = False
+    slicing = None   # a file's boxes are what they are: no window to choose
 
     def __init__(self, path: str | Path, frame_names: Sequence[str]) -> None:
         self.path = Path(path)
@@ -52,7 +64,7 @@ class FileDetections:
             raise InputError(f"{self.path}: lists none of this flight's frames (it has {example!r}, the flight "
                              f"{frame_names[0]!r}…); key detections by frame file name")
 
-    def __call__(self, frame_name: str, image: np.ndarray | None = None) -> list[Detection]:
+    def __call__(self, frame_name: str, image: np.ndarray | None = None, window: Window | None = None) -> list[Detection]:
         return self.by_name.get(frame_name, [])
 
     def describe(self) -> dict:

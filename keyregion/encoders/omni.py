@@ -144,14 +144,15 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             out[i] = image
         return out
 
-    def _batches(self, images: np.ndarray) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
-        """Per batch: its images and layer → n×P×C activations (with `half_turn="both"`, P covers both turns)."""
+    def _batches(self, images: np.ndarray, dtype: type = np.float32) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+        """Per batch: its images and layer → n×P×C activations (with `half_turn="both"`, P covers both turns);
+        float64 for fitting (ICA's whitening), float32 for encoding (the backbone's own precision)."""
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
             views = [chunk, chunk[:, ::-1, ::-1]] if self.half_turn == "both" else [chunk]
             taps = [self.network.tap(np.ascontiguousarray(v), self.tapped) for v in views]
             yield chunk, {name: torch.cat([t[name].permute(0, 2, 3, 1).flatten(1, 2) for t in taps], dim=1)
-                          .double().numpy() for name in self.tapped}
+                          .numpy().astype(dtype, copy=False) for name in self.tapped}
 
     # -- fitting ----------------------------------------------------------------------------
 
@@ -168,7 +169,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         images = self._images(crops)
         quota = math.ceil(self.max_samples / len(images))
         samples: dict[str, list[np.ndarray]] = {name: [] for name in self.tapped}
-        for _, features in self._batches(images):
+        for _, features in self._batches(images, np.float64):
             for name, f in features.items():
                 samples[name] += [row[np.sort(rng.choice(len(row), min(quota, len(row)), replace=False))] for row in f]
         self.layer_models_ = {}
@@ -196,19 +197,27 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     # -- encoding ---------------------------------------------------------------------------
 
     def _histograms(self, name: str, features: np.ndarray) -> np.ndarray:
-        model = self.layer_models_[name]
+        model = self._encoding_model(name)
         n, p, _ = features.shape
-        letters = (features.reshape(n * p, -1) - model.mean) @ model.unmixing.T
-        d2 = _sq_dist(letters, model.words)
+        # letters·words expanded as one product: |l - w|² = |l|² - 2 l·w + |w|², all in float32
+        letters = features.reshape(n * p, -1) @ model.unmixing_t - model.offset
+        d2 = (letters * letters).sum(1, keepdims=True) - 2 * letters @ model.words_t + model.words_sq
         if self.assignment == "hard":
             weights = np.zeros_like(d2)
             weights[np.arange(len(d2)), d2.argmin(axis=1)] = 1.0
         else:
-            logits = -(d2 - d2.min(axis=1, keepdims=True)) / model.bandwidth
-            weights = np.exp(logits)
+            weights = np.exp((d2.min(axis=1, keepdims=True) - d2) * np.float32(1.0 / model.bandwidth))
             weights /= weights.sum(axis=1, keepdims=True)
         hist = np.sqrt(weights.reshape(n, p, -1).mean(axis=1))  # square root: bursty words count less
         return hist / np.maximum(np.linalg.norm(hist, axis=1, keepdims=True), 1e-12)
+
+    def _encoding_model(self, name: str) -> "_EncodingLayer":
+        """A layer's fitted numbers rearranged once for encoding (float32, the mean folded into an offset)."""
+        cache = self.__dict__.setdefault("_encoding", {})
+        model = self.layer_models_[name]
+        if cache.get(name, (None,))[0] is not model:
+            cache[name] = (model, _EncodingLayer.of(model))
+        return cache[name][1]
 
     @property
     def output_dim(self) -> int:
@@ -271,6 +280,23 @@ class OmniModeler(TransformerMixin, BaseEstimator):
                              f"the same {net.name} weights file (--backbone-weights)")
         model.layer_models_ = {name: LayerModel.from_json(d) for name, d in state["layers"].items()}
         return model
+
+
+@dataclass(frozen=True)
+class _EncodingLayer:
+    """One `LayerModel` as `transform` uses it: letters = features @ unmixing_t - offset."""
+
+    unmixing_t: np.ndarray   # C × n_letters
+    offset: np.ndarray       # n_letters: mean @ unmixing_t
+    words_t: np.ndarray      # n_letters × n_words
+    words_sq: np.ndarray     # n_words: |word|²
+    bandwidth: float
+
+    @classmethod
+    def of(cls, model: LayerModel) -> "_EncodingLayer":
+        unmixing_t = model.unmixing.T.astype(np.float32)
+        return cls(unmixing_t, (model.mean @ model.unmixing.T).astype(np.float32), model.words.T.astype(np.float32),
+                   (model.words ** 2).sum(1).astype(np.float32), model.bandwidth)
 
 
 def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:

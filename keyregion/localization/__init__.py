@@ -11,13 +11,14 @@
 
 from .chain import FrameChain
 from .config import ChainConfig, LocateConfig
+from .focus import FocusConfig
 from .factory import KEY_REGION, build_localizer, localizer_modes
 from .identities import IdentityIndex, Match
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer, Prior
 from .loop import INIT_SIGMA_M, FrameResult, locate_flight, stage_seconds
 from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offsets, solve_ground_pose, tilted_pose
 
-__all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "Fix", "FrameChain", "FrameResult",
+__all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix", "FrameChain", "FrameResult",
            "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer", "Match", "Prior", "build_localizer",
            "choose_pose", "level_pose", "locate_flight", "localizer_modes", "predicted_ground", "rectified_offsets",
            "solve_ground_pose", "stage_seconds", "tilted_pose"]

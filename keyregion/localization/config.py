@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..errors import InputError
+from .focus import FocusConfig
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,8 @@ class LocateConfig:
     predicted footprint plus this (and 3 sigma) are searched. `guide_margin_m` 2: how far from
     its predicted ground point (plus 3 sigma) a car's identity may be in guided matching, a
     little less than the spacing of parked cars. `chain`: where a frame's own matches give no
-    pose, the matches of its last `chain.frames` frames together (`chain.py`).
+    pose, the matches of its last `chain.frames` frames together (`chain.py`). `focus`: less
+    work per frame once locked (`focus.py`).
     """
 
     k: int = 5
@@ -62,6 +64,7 @@ class LocateConfig:
     trusted_inliers: int = 10
     seed: int = 0
     chain: ChainConfig = field(default_factory=ChainConfig)
+    focus: FocusConfig = field(default_factory=FocusConfig)
 
     def __post_init__(self) -> None:
         checks = [

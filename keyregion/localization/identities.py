@@ -7,6 +7,10 @@ Two ways, one index:
 - `guided`: once the filter predicts where the camera is, each car's predicted ground point
   names the identities within reach, and of those the one whose views it resembles most.
   Where near-identical cars defeat the vote, position tells them apart.
+
+`match` over the whole dictionary (a cold start, or a frame without a prediction) searches
+`ViewSearch`: exact, a matrix product, up to `APPROXIMATE_FROM` views; beyond, faiss's inverted
+lists (keyregion[scale]). A search restricted to the identities in reach is always exact.
 """
 
 from __future__ import annotations
@@ -36,6 +40,61 @@ class Match:
     frames_ago: int = 0
 
 
+# Measured with keyregion/bench/knn.py on 2 shared, loaded cores, 20 cars a frame: exact search takes ~4 ms a
+# frame per 1000 views (0.4 s at 100 000), the index ~1/4 of that at 400 000 views with recall@5 1.0 on simulated
+# views (0.998 at 4000, 0.999 at 40 000), but building it takes 4 s at 40 000 views and 59 s at 400 000, once per run.
+APPROXIMATE_FROM = 100_000   # views
+PROBE_SHARE = 0.05           # of the inverted lists searched per query
+
+
+def exact_nearest(queries: np.ndarray, vectors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(views, similarities), q × k each, of every query's k most similar unit rows (in no order)."""
+    sim = queries @ vectors.T
+    nearest = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+    return nearest, np.take_along_axis(sim, nearest, axis=1)
+
+
+class ViewSearch:
+    """The k most similar dictionary views of each query, cosine on unit rows: exact below
+    `approximate_from` views, else an inverted-file index (faiss `IndexIVFFlat`, inner product,
+    √n spherical k-means lists, a seeded training sample) that searches `PROBE_SHARE` of its lists.
+    Without faiss installed, exact at any size (`approximate` is then False)."""
+
+    def __init__(self, vectors: np.ndarray, approximate_from: int | None = None, seed: int = 0) -> None:
+        self.vectors = np.ascontiguousarray(vectors, np.float32)
+        self.wants_approximate = len(vectors) >= (APPROXIMATE_FROM if approximate_from is None else approximate_from)
+        self.index = _inverted_file(self.vectors, seed) if self.wants_approximate else None
+
+    @property
+    def approximate(self) -> bool:
+        return self.index is not None
+
+    def nearest(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(views, similarities), q × k each; an approximate search may find fewer than k (view -1)."""
+        k = min(k, len(self.vectors))
+        if self.index is None:
+            return exact_nearest(queries, self.vectors, k)
+        similarities, views = self.index.search(np.ascontiguousarray(queries, np.float32), k)
+        return views, similarities
+
+
+def _inverted_file(vectors: np.ndarray, seed: int):
+    """faiss's IVF over the views, or None without faiss."""
+    try:
+        import faiss
+    except ImportError:
+        return None
+    n, dim = vectors.shape
+    lists = max(1, min(round(math.sqrt(n)), n // 39))   # faiss wants ≥ 39 training points a list
+    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, lists, faiss.METRIC_INNER_PRODUCT)
+    index.cp.spherical, index.cp.seed = True, seed   # unit centroids: the nearest list by inner product
+    sample = np.random.default_rng(seed).choice(n, min(n, 64 * lists), replace=False)
+    index.train(vectors[np.sort(sample)])
+    index.add(vectors)
+    index.nprobe = max(1, math.ceil(PROBE_SHARE * lists))
+    return index
+
+
 class IdentityIndex:
     """A dictionary's encoded views (`vectors`, unit rows; `owners`, their identity) and its
     identities' ground centres (`centers`, local metres of the dictionary's frame)."""
@@ -46,6 +105,7 @@ class IdentityIndex:
         self.vectors, self.owners = dictionary.descriptors()
         if len(self.vectors) == 0:
             raise InputError("the dictionary has no encoded detections to match against")
+        self.search = ViewSearch(self.vectors, seed=config.seed)
         lat, lon = dictionary.centers_latlon().T
         self.centers = np.column_stack(self.frame.to_enu(lat, lon))
         self.n_identities = len(dictionary.identities)
@@ -53,17 +113,22 @@ class IdentityIndex:
     @property
     def warnings(self) -> list[str]:
         """Settings under which most identities can never be matched (said before a flight runs for nothing):
-        a sparse photo survey sees each car only once or twice, and 3 of 5 neighbours cannot agree."""
+        a sparse photo survey sees each car only once or twice, and 3 of 5 neighbours cannot agree; and a
+        dictionary large enough for approximate search without faiss to do it."""
         k = min(self.config.k, len(self.vectors))
         needed = math.ceil(self.config.prob_threshold * k - 1e-9)
         views = np.bincount(self.owners, minlength=self.n_identities)
         reachable = float(np.mean(views >= needed))
-        if reachable >= 0.5:
-            return []
-        return [f"--prob-threshold {self.config.prob_threshold} with --k {k} needs {needed} of {k} neighbours on "
-                f"one identity, but only {reachable:.0%} of the identities have {needed} encoded views: "
-                f"lower --k (e.g. --k {max(1, int(np.median(views)))}) or --prob-threshold, "
-                f"or map with more --views-per-identity"]
+        said = []
+        if self.search.wants_approximate and not self.search.approximate:
+            said.append(f"{len(self.vectors)} dictionary views: k-NN is exact without faiss (a cold start searches "
+                        "them all); pip install 'keyregion[scale]' for approximate search")
+        if reachable < 0.5:
+            said.append(f"--prob-threshold {self.config.prob_threshold} with --k {k} needs {needed} of {k} neighbours "
+                        f"on one identity, but only {reachable:.0%} of the identities have {needed} encoded views: "
+                        f"lower --k (e.g. --k {max(1, int(np.median(views)))}) or --prob-threshold, "
+                        f"or map with more --views-per-identity")
+        return said
 
     def near(self, en: tuple[float, float], radius_m: float) -> np.ndarray:
         """Indices of the identities whose centre lies within `radius_m` of `en`."""
@@ -72,22 +137,27 @@ class IdentityIndex:
     def match(self, descriptors: np.ndarray, candidates: np.ndarray | None = None) -> list[tuple[int, int, float]]:
         """(query, identity, probability) of the most probable identity of each query over the
         threshold; one query per identity. `candidates` restricts the search to some identities."""
-        vectors, owners = self.vectors, self.owners
-        if candidates is not None:
+        owners = self.owners
+        if candidates is None:
+            k = min(self.config.k, len(self.vectors))
+            nearest, sims = self.search.nearest(descriptors, k)
+        else:
             keep = np.isin(owners, candidates)
-            vectors, owners = vectors[keep], owners[keep]
-        if len(vectors) == 0:
-            return []
-        k = min(self.config.k, len(vectors))
-        sim = descriptors @ vectors.T
-        nearest = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+            vectors, owners = self.vectors[keep], owners[keep]
+            if len(vectors) == 0:
+                return []
+            k = min(self.config.k, len(vectors))
+            nearest, sims = exact_nearest(descriptors, vectors, k)
         best: dict[int, tuple[int, float, float]] = {}
-        for q, row in enumerate(nearest):
-            ids, votes = np.unique(owners[row], return_counts=True)
+        for q, (row, sim) in enumerate(zip(nearest, sims, strict=True)):
+            found = row >= 0
+            if not found.any():
+                continue
+            ids, votes = np.unique(owners[row[found]], return_counts=True)
             top = int(np.argmax(votes))  # ties: the lower identity index, deterministically
             prob = votes[top] / k
             ident = int(ids[top])
-            score = (prob, float(sim[q, row].max()))
+            score = (prob, float(sim[found].max()))
             if prob >= self.config.prob_threshold and (ident not in best or score > best[ident][1:]):
                 best[ident] = (q, *score)
         return sorted((q, ident, p) for ident, (q, p, _) in best.items())

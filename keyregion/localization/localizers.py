@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from ..camera import Intrinsics
-from ..detection.sliced import Detection
+from ..detection.sliced import Detection, SliceConfig
 from ..dictionary import IdentityDictionary
 from ..encoders import OmniModeler
 from ..errors import InputError
@@ -31,6 +31,7 @@ from ..geo import LocalFrame, ReferenceMap
 from ..registration import Registrar, Tracker, camera_position
 from .chain import FrameChain
 from .config import LocateConfig
+from .focus import DescriptorMemory, detection_window, image_points
 from .identities import IdentityIndex, Match
 from .pose import Fix, predicted_ground, solve_ground_pose
 
@@ -48,11 +49,14 @@ class Prior:
 class Localizer(Protocol):
     """What the flight loop needs of a localizer. `frame` is the local frame its fixes are in;
     `needs_prior` says it cannot start without a `Prior` (a dense matcher has no index);
+    `focus` names the part of the frame worth detecting in (None: all of it);
     `locate` writes its stages' seconds into `times` when given one."""
 
     frame: LocalFrame
     needs_prior: bool
     warnings: list[str]
+
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None: ...
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix: ...
@@ -89,10 +93,28 @@ class KeyRegionLocalizer:
         self.frame = self.index.frame
         # the mapping flight's height sizes the search around a prior when the barometer is silent
         self.mapping_height_m: float | None = dictionary.source.get("altitude_m")
+        self.memory = DescriptorMemory(config.focus) if config.focus.reuse else None
 
     @property
     def warnings(self) -> list[str]:
         return self.index.warnings
+
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None:
+        """The block of slices where the prior puts enough identities (`focus.detection_window`);
+        None without a good prior with a heading and the barometer, or when frames are chained
+        (a chain carries every car of the frames before)."""
+        cfg, cam = self.config.focus, self.camera
+        if not cfg.window or self.chain is not None or prior is None or prior.heading_deg is None \
+                or prior.sigma_m > cfg.max_sigma_m or not row.alt_m or row.alt_m <= 0:
+            return None
+        near = self._candidates(prior, row.alt_m)
+        try:
+            uv = image_points(cam, self.index.centers[near], row, prior.en, prior.heading_deg)
+        except ValueError:   # a point behind the camera: attitude far from nadir, look everywhere
+            return None
+        uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)]
+        return detection_window(uv, cam.width, cam.height, slicing.slice_size, slicing.overlap,
+                                cfg.min_identities, cfg.margin_px)
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
@@ -100,14 +122,21 @@ class KeyRegionLocalizer:
         with a heading also by position), and solve the pose; where that gives none, with the
         matches of the frames before it too (`chain`)."""
         cfg, clock = self.config, _Stopwatch(times)
-        dets = sorted(detections, key=lambda d: -d.score)[: cfg.max_queries]
+        ranked = sorted(detections, key=lambda d: -d.score)
+        recalled = self._recall(ranked, row, prior)
+        # cars already described first (no encoding), then the strongest new ones; kept in score order
+        chosen = sorted(sorted(range(len(ranked)), key=lambda q: q not in recalled)[: cfg.max_queries])
+        dets = [ranked[q] for q in chosen]
+        recalled = {i: recalled[q] for i, q in enumerate(chosen) if q in recalled}
         few = Fix(False, f"{len(dets)} cars in view", detections=len(detections))
         if len(dets) < cfg.min_inliers and self.chain is None:
             return few
-        matches = self._matches(image, dets, row, prior, clock) if dets else []
+        matches, descriptors = self._matches(image, dets, recalled, row, prior, clock) if dets else ([], None)
         fix = solve_ground_pose(matches, self.camera, row, cfg, len(detections)) if len(dets) >= cfg.min_inliers \
             else few
         clock.lap("pose")
+        if self.memory is not None:
+            self._remember(fix, dets, descriptors, row)
         if self.chain is None:
             return fix
         if fix.ok:
@@ -120,16 +149,58 @@ class KeyRegionLocalizer:
         # several frames' matches back it, but through a homography: the filter's gate has the last word
         return replace(joint, model=f"{joint.model}+chain", trusted=False) if joint.ok else fix
 
-    def _matches(self, image: np.ndarray, dets: Sequence[Detection], row: TelemetryRow, prior: Prior | None,
-                 clock: _Stopwatch) -> list[Match]:
-        gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
-        descriptors = self.encoder.transform([self.encoder.prepare(image, d.bbox, gsd) for d in dets])
+    def _matches(self, image: np.ndarray, dets: Sequence[Detection], recalled: dict[int, int], row: TelemetryRow,
+                 prior: Prior | None, clock: _Stopwatch) -> tuple[list[Match], np.ndarray]:
+        descriptors = self._descriptors(image, dets, recalled, row)
         clock.lap("encode")
         matched = self.index.match(descriptors, self._candidates(prior, row.alt_m))
         guided = self._guided(descriptors, dets, row, prior, matched)
         clock.lap("match")
         return [Match(q, i, p, dets[q].center, tuple(self.index.centers[i]), g)
-                for g, found in ((False, matched), (True, guided)) for q, i, p in found]
+                for g, found in ((False, matched), (True, guided)) for q, i, p in found], descriptors
+
+    def _recall(self, ranked: Sequence[Detection], row: TelemetryRow, prior: Prior | None) -> dict[int, int]:
+        """Car → the last frame's car it is (`DescriptorMemory.recall`), where a prior with a heading and the
+        barometer place this frame's cars on the ground."""
+        if self.memory is None or not ranked or prior is None or prior.heading_deg is None \
+                or not row.alt_m or row.alt_m <= 0:
+            return {}
+        uv = np.array([d.center for d in ranked])
+        return self.memory.recall(predicted_ground(self.camera, uv, row, prior.en, prior.heading_deg), prior.sigma_m)
+
+    def _descriptors(self, image: np.ndarray, dets: Sequence[Detection], recalled: dict[int, int],
+                     row: TelemetryRow) -> np.ndarray:
+        """Each car's descriptor: kept from the last frame for the `recalled` cars when the `verify`
+        strongest of them still look the same, else encoded now."""
+        gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
+        checks = list(recalled)[: self.config.focus.verify]
+        fresh = [q for q in range(len(dets)) if q not in recalled or q in checks]
+        kept = self.memory.descriptors if recalled else None
+        encoded = self._encode(image, [dets[q] for q in fresh], gsd) if fresh else None
+        out = np.empty((len(dets), (kept if encoded is None else encoded).shape[1]), np.float32)
+        if fresh:
+            out[fresh] = encoded
+        if recalled and all(out[q] @ kept[recalled[q]] >= self.config.focus.min_cosine for q in checks):
+            for q, j in recalled.items():
+                if q not in checks:
+                    out[q] = kept[j]
+        elif recalled:   # the prediction slipped (a car's neighbour answered): encode the rest too
+            rest = [q for q in recalled if q not in checks]
+            if rest:
+                out[rest] = self._encode(image, [dets[q] for q in rest], gsd)
+        return out
+
+    def _encode(self, image: np.ndarray, dets: Sequence[Detection], gsd: float | None) -> np.ndarray:
+        return self.encoder.transform([self.encoder.prepare(image, d.bbox, gsd) for d in dets])
+
+    def _remember(self, fix: Fix, dets: Sequence[Detection], descriptors: np.ndarray | None,
+                  row: TelemetryRow) -> None:
+        """This frame's cars for the next one: ground points by this fix, only from a trusted one."""
+        if not fix.ok or not fix.trusted or descriptors is None or not row.alt_m or row.alt_m <= 0:
+            self.memory.forget()
+            return
+        uv = np.array([d.center for d in dets])
+        self.memory.remember(predicted_ground(self.camera, uv, row, (fix.e, fix.n), fix.heading_deg), descriptors)
 
     def _candidates(self, prior: Prior | None, height_m: float | None) -> np.ndarray | None:
         """Identities within the footprint around the prior, plus 3 sigma and `search_margin_m`
@@ -167,6 +238,9 @@ class KeypointLocalizer:
         self.tracker = Tracker(registrar)
         self.needs_prior = registrar.needs_prior
 
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> None:
+        return None   # detections are not used
+
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
         clock = _Stopwatch(times)
@@ -197,6 +271,9 @@ class FallbackLocalizer:
     @property
     def warnings(self) -> list[str]:
         return [*self.primary.warnings, *self.fallback.warnings]
+
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None:
+        return self.primary.focus(row, prior, slicing)   # the fallback does not use detections
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy as np
 from ..detection.sliced import Detection
 from ..errors import InputError
 from ..filtering import FilterConfig, Measurement, TrackFilter
-from ..flight import Flight, frame_name
+from ..flight import Flight, TelemetryRow, frame_name
 from ..progress import bar as progress_bar
 from ..registration import COLD_START_HELP
 from ..tracks import TrackPoint
@@ -27,7 +28,8 @@ from .pose import Fix
 INIT_SIGMA_M = 50.0
 """1-sigma of a rough start position a person gives (`--init`): a guess from a map, not a fix."""
 
-Detections = Callable[[str, np.ndarray | None], list[Detection]]
+Detections = Callable[..., list[Detection]]
+"""Frame file name, pixels and (where the source has `slicing`) a window → that frame's detections."""
 
 
 @dataclass(frozen=True)
@@ -54,19 +56,16 @@ def locate_flight(flight: Flight, localizer: Localizer, detections: Detections |
 
 def _frames(flight: Flight, localizer: Localizer, detections: Detections | None, track: TrackFilter,
             init: Prior | None, progress: bool) -> Iterator[FrameResult]:
-    bar = progress_bar(flight.telemetry, desc="kr-locate", unit="frame", disable=not progress)
+    bar = progress_bar(_read_ahead(flight, flight.telemetry), desc="kr-locate", unit="frame",
+                       total=len(flight.telemetry), disable=not progress)
     locked, status, heading = 0, "nofix", None
-    for row in bar:
-        image = flight.read_frame(row.frame)
-        start = time.perf_counter()
-        dets = detections(frame_name(row.frame), image) if detections is not None else []
-        seconds = {"detect": time.perf_counter() - start}
+    for row, image in bar:
         near = track.predict(row.time_s) if status in ("lock", "coast") else None
         if near is not None:
             prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
         else:
             prior = init if locked == 0 else None
-        fix = localizer.locate(image, dets, row, prior, seconds)
+        fix, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
         start = time.perf_counter()
         measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
         state = track.step(row.time_s, measurement)
@@ -77,6 +76,46 @@ def _frames(flight: Flight, localizer: Localizer, detections: Detections | None,
         locked += status == "lock"
         bar.set_postfix(locked=locked)
         yield FrameResult(fix, point, seconds)
+
+
+def _read_ahead(flight: Flight, rows: Iterable[TelemetryRow]) -> Iterator[tuple[TelemetryRow, np.ndarray]]:
+    """Each row with its frame, the next frame read and decoded in a thread meanwhile (one
+    ahead only: a slow consumer never piles frames up)."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="kr-read") as pool:
+        pending = None
+        for row in rows:
+            future = pool.submit(flight.read_frame, row.frame)
+            if pending is not None:
+                yield pending[0], pending[1].result()
+            pending = (row, future)
+        if pending is not None:
+            yield pending[0], pending[1].result()
+
+
+def _locate(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row, prior: Prior | None
+            ) -> tuple[Fix, dict[str, float]]:
+    """One frame's fix: detections in the localizer's focus window first, where it has one;
+    a window that gives no fix is followed by the whole frame (re-acquisition, one more pass)."""
+    slicing = getattr(detections, "slicing", None)
+    window = localizer.focus(row, prior, slicing) if slicing is not None else None
+    seconds: dict[str, float] = {}
+    fix = _attempt(localizer, detections, name, image, row, prior, window, seconds)
+    if window is not None and not fix.ok:
+        again: dict[str, float] = {}
+        fix = _attempt(localizer, detections, name, image, row, prior, None, again)
+        seconds = {**seconds, **{k: seconds.get(k, 0.0) + v for k, v in again.items()}}
+    return fix, seconds
+
+
+def _attempt(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row,
+             prior: Prior | None, window, seconds: dict[str, float]) -> Fix:
+    start = time.perf_counter()
+    if detections is None:
+        dets = []
+    else:
+        dets = detections(name, image) if window is None else detections(name, image, window)
+    seconds["detect"] = time.perf_counter() - start
+    return localizer.locate(image, dets, row, prior, seconds)
 
 
 def stage_seconds(results: Sequence[FrameResult]) -> dict[str, float]:
