@@ -4,6 +4,8 @@ The console scripts start here (pyproject's [project.scripts]), not in the comma
 importing a command pulls in torch, OpenCV and SAHI, seconds of work during which Ctrl-C must
 already end the command with one line and exit status 130, not a traceback. So this module
 imports nothing heavy, installs the signal handling, and only then imports the command.
+`python -m keyregion.cli.<command>` imports this package first too, before the command's
+module: then the signals end the process at once, with the same line and status.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ import importlib
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
-from keyregion.interrupts import Interrupted, raised_as_exceptions
+from keyregion.interrupts import Interrupted, exit_on_signals, raised_as_exceptions
 
 
 @contextmanager
@@ -29,7 +32,14 @@ def ending_on_signals(prog: str) -> Iterator[None]:
             raise SystemExit(exc.exit_code) from None
 
 
-def _console_script(module: str, prog: str) -> Callable[[], None]:
+def _prog(module: str) -> str:
+    """The command a module of this package is: import_ → kr-import."""
+    return f"kr-{module.rstrip('_')}"
+
+
+def _console_script(module: str) -> Callable[[], None]:
+    prog = _prog(module)
+
     def main() -> None:
         with ending_on_signals(prog):
             command = importlib.import_module(f"{__name__}.{module}").main
@@ -39,12 +49,30 @@ def _console_script(module: str, prog: str) -> Callable[[], None]:
     return main
 
 
-kr_sim = _console_script("sim", "kr-sim")
-kr_detect = _console_script("detect", "kr-detect")
-kr_map = _console_script("map", "kr-map")
-kr_locate = _console_script("locate", "kr-locate")
-kr_dict = _console_script("dict", "kr-dict")
-kr_index = _console_script("index", "kr-index")
-kr_eval = _console_script("eval", "kr-eval")
-kr_import = _console_script("import_", "kr-import")
-kr_data = _console_script("data", "kr-data")
+kr_sim = _console_script("sim")
+kr_detect = _console_script("detect")
+kr_map = _console_script("map")
+kr_locate = _console_script("locate")
+kr_dict = _console_script("dict")
+kr_index = _console_script("index")
+kr_eval = _console_script("eval")
+kr_import = _console_script("import_")
+kr_data = _console_script("data")
+
+
+def _run_as_main() -> str | None:
+    """X while `python -m keyregion.cli.X` imports this package on its way to module X: Python
+    sets sys.argv[0] to "-m" only while it locates the module it is asked to run."""
+    if sys.argv[:1] != ["-m"]:
+        return None
+    for i, arg in enumerate(sys.orig_argv[1:], start=1):
+        if arg.startswith("-m"):
+            target = arg[2:] or next(iter(sys.orig_argv[i + 1:]), "")
+            module = target.removeprefix(f"{__name__}.")
+            command = module != target and not module.startswith("_")
+            return module if command and (Path(__file__).parent / f"{module}.py").is_file() else None
+    return None
+
+
+if (_module := _run_as_main()) is not None:
+    exit_on_signals(_prog(_module))

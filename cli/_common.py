@@ -16,6 +16,7 @@ from keyregion import progress
 from keyregion.detection import DETECTORS, DetectorSpec, SliceConfig
 from keyregion.detection.sliced import MATCH_METRICS, POSTPROCESS_TYPES
 from keyregion.errors import InputError
+from keyregion.text import printable
 
 from . import ending_on_signals
 
@@ -84,7 +85,7 @@ def _run(command: click.Command, prog: str, argv: Sequence[str] | None) -> None:
         click.echo(f"{prog}: {'interrupted' if interrupted else 'aborted'}", err=True)
         sys.exit(130 if interrupted else 1)
     except click.ClickException as exc:
-        click.echo(f"{prog}: error: {exc.format_message()} (see {prog} --help)", err=True)
+        click.echo(f"{prog}: error: {printable(exc.format_message())} (see {prog} --help)", err=True)
         sys.exit(exc.exit_code)
     except InputError as exc:
         click.echo(f"{prog}: error: {exc}", err=True)
@@ -95,7 +96,8 @@ def _run(command: click.Command, prog: str, argv: Sequence[str] | None) -> None:
     except Exception as exc:  # a failure of ours, not of the input: say so, keep it to one line
         if os.environ.get("KEYREGION_DEBUG"):
             traceback.print_exc()
-        click.echo(f"{prog}: failed: {type(exc).__name__}: {exc} (set KEYREGION_DEBUG=1 for a traceback)", err=True)
+        click.echo(f"{prog}: failed: {type(exc).__name__}: {printable(exc)} (set KEYREGION_DEBUG=1 for a traceback)",
+                   err=True)
         sys.exit(1)
     sys.exit(code if isinstance(code, int) else 0)
 

@@ -66,8 +66,8 @@ def fetch(names, mirror, dest, force, quiet, as_json) -> None:
             check_fetchable(s, mirror)
     lines, done = [], {}
     for s in sets:
-        click.echo(f"{s.name}: {s.licence} — {s.use} ({s.terms})", err=True)
         got = fetch_set(s, dest, mirror, force, progress=not quiet)
+        lines.append(f"{s.name}: {s.licence} — {s.use} ({s.terms})")  # with what was fetched: a refusal is one line
         if got.status == "present":
             lines.append(f"{s.name}: already in {got.folder} (--force fetches it again)")
         else:

@@ -46,7 +46,7 @@ def _write(out: Path, overwrite: bool, as_json: bool, heading: str,
 @eval_group.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--quick", is_flag=True, help="Half the frames, fewer thresholds, blur 0 and 7 only (minutes, not hours).")
-@click.option("--seed", default=0, show_default=True, help="World and flight seed of the synthetic setup.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="World and flight seed of the synthetic setup.")
 @click.option("--only", help=f"Comma-separated tables to make: {','.join(TABLES)} [default: all].")
 @overwrite_option
 @quiet_option

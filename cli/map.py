@@ -54,7 +54,7 @@ _defaults = MappingConfig()
                    "VGG-11]; for xfeat, aliked, disk [default: the installed package's].")
 @click.option("--encoder-from", type=click.Path(path_type=Path),
               help="Reuse the fitted encoder of this dictionary (so that the two can be merged).")
-@click.option("--seed", default=0, show_default=True, help="Seed of the encoder's sampling, ICA and k-means.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the encoder's sampling, ICA and k-means.")
 @click.option("--png", type=click.Path(path_type=Path),
               help="Identities over the map [default: OUTPUT's name + _identities.png].")
 @overwrite_option

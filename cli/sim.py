@@ -23,7 +23,7 @@ def sim() -> None:
 
 @sim.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--seed", default=0, show_default=True, help="Layout, cars and textures all follow from it.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Layout, cars and textures all follow from it.")
 @click.option("--size-m", default=500.0, show_default=True, help="Side of the square world (m).")
 @click.option("--gsd", default=0.05, show_default=True, help="Flight-day ground resolution (m/px); finer than any frame.")
 @click.option("--map-gsd", default=0.15, show_default=True, help="Reference map resolution (m/px), satellite-like.")
@@ -64,7 +64,7 @@ def world(out, seed, size_m, gsd, map_gsd, lat, lon, overwrite, quiet, as_json) 
 @click.option("--gps-sigma-m", default=_defaults.gps_sigma_m, show_default=True, help="Logged GPS drift (1 sigma).")
 @click.option("--gps-denied", is_flag=True, help="Log no lat/lon at all.")
 @click.option("--video", is_flag=True, help="Also write OUT/flight.mp4.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @overwrite_option
 @quiet_option
 @json_option
@@ -91,7 +91,7 @@ def flight(world_dir, out, path_kind, altitude_ft, altitude_m, speed, fps, width
 
 @sim.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--with-blur", is_flag=True, help="Also Flight Path #2 at 300 ft with blur 3, 5, 7 (Table 3).")
 @overwrite_option
 @quiet_option

@@ -1,7 +1,9 @@
 """Files written so that nothing is lost or mixed: a reader never sees half a file or folder, a
 failure leaves the old ones as they were, and the files one command writes together (a track CSV
 with its GeoJSON, GPX and pictures; a dictionary with its picture) replace the old ones together.
-And the one CSV reader, whose line numbers let every table's errors name the file and line.
+And the readers of what comes in: the one JSON reader for files keyregion did not write (a
+pickle, a cut copy, a document nested 100 000 deep: one line naming the file), and the one CSV
+reader, whose line numbers let every table's errors name the file and line.
 
 How, on POSIX: the members of an output set are written into a staging folder beside them,
 `.NAME.kr-tmp-XXXXXXXX` (NAME: the first member's name), which the writing process holds locked
@@ -18,9 +20,11 @@ states the guarantee.
 from __future__ import annotations
 
 import csv
+import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
 import re
 import secrets
@@ -34,6 +38,7 @@ from typing import IO, Any
 
 from . import interrupts
 from .errors import InputError
+from .text import loads_json
 
 TEMP_MARK = ".kr-tmp-"
 _STAGING_NAME = re.compile(r"^\..*\.kr-tmp-[0-9a-f]{8}$")
@@ -203,6 +208,20 @@ class _Staging:
             os.close(self.fd)
 
 
+@contextmanager
+def _output_path(folder: Path) -> Iterator[None]:
+    """A folder that cannot hold outputs because of the path the user gave (a file in the way,
+    no permission, a read-only file system) as bad input; a full disk stays a failure."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EEXIST, errno.ENOTDIR, errno.ENOENT, errno.EROFS,
+                             errno.ENAMETOOLONG):
+            raise
+        reason = "a file is in the way" if exc.errno in (errno.EEXIST, errno.ENOTDIR) else exc.strerror
+        raise InputError(f"{folder}: cannot write there ({reason}); choose another output path") from None
+
+
 class _OutputSet:
     """The members, staging folders and staged files of one `atomic_files` block."""
 
@@ -211,7 +230,8 @@ class _OutputSet:
         self.targets = [Path(os.path.abspath(p)) for p in paths]
         folders = list(dict.fromkeys(t.parent for t in self.targets))
         for folder in folders:
-            folder.mkdir(parents=True, exist_ok=True)
+            with _output_path(folder):
+                folder.mkdir(parents=True, exist_ok=True)
             _sweep(folder)  # first: finishing a killed run's commit may bring back a file to refuse
         check_new(paths, overwrite)  # named as the caller named them
         self.staged: list[Path] = []
@@ -219,7 +239,8 @@ class _OutputSet:
         try:
             for folder in folders:
                 first = next(t for t in self.targets if t.parent == folder)
-                self.stagings[folder] = _Staging(folder, first.name)
+                with _output_path(folder):
+                    self.stagings[folder] = _Staging(folder, first.name)
         except BaseException:
             self.close()
             raise
@@ -307,6 +328,56 @@ def write_json(path: str | Path, doc: Any, overwrite: bool = True, indent: int |
     return Path(path)
 
 
+def parse_json(data: bytes | str, where: object, error: type[InputError] = InputError) -> Any:
+    """The document of an untrusted JSON text, or one `error` line naming `where` (the file) and
+    what it is instead: a Python pickle (never unpickled: it could run code), empty, not UTF-8,
+    cut short, not JSON, nested deeper than any keyregion file (`text.loads_json`), or holding
+    a number JSON cannot hold (NaN, Infinity, 1e400). A UTF-8 byte order mark is allowed."""
+    if isinstance(data, bytes):
+        if data[:1] == b"\x80":
+            raise error(f"{where}: is a Python pickle, not JSON; keyregion never unpickles (it could run code)")
+        try:
+            data = data.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise error(f"{where}: not UTF-8 JSON text (binary data?)") from None
+    text = data.removeprefix("\ufeff")
+    if not text.strip():
+        raise error(f"{where}: is empty (an interrupted copy?)")
+    try:
+        return loads_json(text, parse_constant=_no_constant, parse_float=_finite_float)
+    except json.JSONDecodeError as exc:
+        if exc.pos >= len(text.rstrip()) - 1:
+            raise error(f"{where}: not valid JSON: it ends early at line {exc.lineno} column {exc.colno} "
+                        "(truncated: an interrupted write or copy?)") from None
+        raise error(f"{where}: not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})") from None
+    except ValueError as exc:  # too deep, or a number that is not one
+        raise error(f"{where}: not valid JSON ({exc})") from None
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:20]} is too large for a number")
+    return value
+
+
+def read_json(path: str | Path, error: type[InputError] = InputError) -> Any:
+    """An untrusted JSON file's document (see `parse_json`), or one `error` line naming it."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise error(f"{path}: not found") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a folder, not a JSON file") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot be read ({exc.strerror})") from None
+    return parse_json(data, path, error)
+
+
 def read_csv_rows(path: Path, required_columns: Sequence[str], expected: Sequence[str], *,
                   error: type[InputError] = InputError, encoding: str | None = "utf-8",
                   header_where: str | None = None) -> Iterator[tuple[int, dict[str, str]]]:
@@ -314,13 +385,21 @@ def read_csv_rows(path: Path, required_columns: Sequence[str], expected: Sequenc
     can name the file and line of a bad value; a cell the row lacks reads as "".
 
     A header without all of `required_columns` raises `error` at `header_where` (default: the
-    path) listing the `expected` columns, and bytes that are not text in `encoding` (default: the
-    locale's) raise it naming the file. A file that cannot be opened raises OSError.
+    path) listing the `expected` columns, as does one naming a column twice (which value would
+    count?); bytes that are not text in `encoding` (default: the locale's) and what is not CSV (a
+    NUL byte, a cell over 128 kB) raise it naming the file. A UTF-8 byte order mark is allowed.
+    A file that cannot be opened raises OSError.
     """
     with path.open(newline="", encoding=encoding) as fh:
+        reader = csv.DictReader(fh)
         try:
-            reader = csv.DictReader(fh)
-            missing = [c for c in required_columns if c not in (reader.fieldnames or [])]
+            header = [name.removeprefix("\ufeff") for name in reader.fieldnames or []]
+            reader.fieldnames = header
+            twice = sorted({c for c in header if header.count(c) > 1})
+            if twice:
+                raise error(f"{header_where or path}: column(s) {', '.join(twice)} named twice in the header; "
+                            "keep one of each")
+            missing = [c for c in required_columns if c not in header]
             if missing:
                 raise error(f"{header_where or path}: missing column(s) {', '.join(missing)}; "
                             f"expected {','.join(expected)}")
@@ -329,3 +408,5 @@ def read_csv_rows(path: Path, required_columns: Sequence[str], expected: Sequenc
         except UnicodeDecodeError as exc:
             raise error(f"{path}: not {exc.encoding} text (byte {exc.object[exc.start:exc.start + 1]!r}); "
                         "save it as UTF-8") from None
+        except csv.Error as exc:
+            raise error(f"{path}:{reader.reader.line_num}: not CSV ({exc})") from None

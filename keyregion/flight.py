@@ -11,9 +11,10 @@ Telemetry is what the drone logged (lat/lon may be empty on a GPS-denied flight)
 what really happened and must never reach an estimate.
 
 A flight is checked whole when it is opened, before any work: flight.json (camera, fps > 0),
-every row (`row_problem`: |lat| ≤ 90, |lon| ≤ 180, alt_m > 0 where logged; frames unique, time
-strictly increasing) and every frame's JPEG header (its size is the camera's, it is not cut
-short). A bad flight is refused (FlightError naming file and line), never partly used.
+every row (`row_problem`: |lat| ≤ 90, |lon| ≤ 180, 0 < alt_m ≤ 100 km, angles within a turn or
+two, where logged; frames unique, time strictly increasing) and every frame's JPEG header (its
+size is the camera's, it is not cut short); a frame libjpeg finds corrupt is refused when it is
+decoded. A bad flight is refused (FlightError naming file and line), never partly used.
 """
 
 from __future__ import annotations
@@ -22,22 +23,30 @@ import csv
 import io
 import json
 import math
+import os
+import sys
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 import cv2
 import numpy as np
 
 from .camera import Intrinsics
 from .errors import InputError
-from .fileio import read_csv_rows
-from .text import loads_json
+from .fileio import read_csv_rows, read_json
 
 TELEMETRY_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "roll_deg", "pitch_deg")
 TRUTH_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg")
 _DECIMALS = {"time_s": 4, "lat": 8, "lon": 8, "alt_m": 3, "heading_deg": 3, "roll_deg": 3, "pitch_deg": 3}
+
+
+MAX_ALT_M = 100_000.0                # a height above ground no aircraft reaches: a unit or parsing slip
+_ANGLE_LIMITS = {"heading_deg": 720.0, "roll_deg": 180.0, "pitch_deg": 180.0}   # a heading may be unwrapped a turn
+MAX_FRAME_PIXELS = 2**30             # what OpenCV decodes (CV_IO_MAX_IMAGE_PIXELS)
 
 
 class FlightError(InputError):
@@ -101,6 +110,9 @@ class Flight:
             raise FlightError(f"{meta_path}: bad or missing 'camera'/'fps' ({exc}); see the flight folder format in the README") from None
         if not (math.isfinite(fps) and fps > 0):
             raise FlightError(f"{meta_path}: fps {fps} must be a frame rate > 0")
+        if camera.width * camera.height > MAX_FRAME_PIXELS:
+            raise FlightError(f"{meta_path}: camera {camera.width}×{camera.height} px is more than a frame can be "
+                              "decoded at (2^30 px); re-import the flight with --max-width")
         telemetry_path = root / "telemetry.csv"
         telemetry = tuple(_read_rows(telemetry_path, TelemetryRow, TELEMETRY_COLUMNS[:2]))
         if not telemetry:
@@ -151,10 +163,7 @@ def read_truth(path: str | Path) -> list[TruthRow]:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        data = loads_json(path.read_text())
-    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
-        raise FlightError(f"{path}: not valid JSON ({exc})") from None
+    data = read_json(path, FlightError)
     if not isinstance(data, dict):
         raise FlightError(f"{path}: expected a JSON object")
     return data
@@ -172,6 +181,18 @@ def row_problem(row: TelemetryRow | TruthRow) -> str | None:
         return f"lon {row.lon} is out of range [-180, 180]"
     if row.alt_m is not None and row.alt_m <= 0:
         return f"alt_m {row.alt_m} is not a height above ground (> 0); leave it empty where it is unknown"
+    if row.alt_m is not None and row.alt_m > MAX_ALT_M:
+        return f"alt_m {row.alt_m} is higher than any aircraft flies (at most {MAX_ALT_M:g} m above ground)"
+    return angle_problem(row)
+
+
+def angle_problem(row: TelemetryRow | TruthRow) -> str | None:
+    """A heading, roll or pitch that is no attitude (None if none): a log's raw angles are
+    checked with this before they are interpolated or converted into range."""
+    for name, limit in _ANGLE_LIMITS.items():
+        value = getattr(row, name)
+        if value is not None and not -limit <= value <= limit:
+            return f"{name} {value} is out of range [-{limit:g}, {limit:g}] degrees"
     return None
 
 
@@ -273,20 +294,65 @@ def image_sources(path: str | Path) -> list[Path]:
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """Any image file as RGB uint8. A JPEG cut short is refused before it is decoded: libjpeg would
-    fill the rest grey and say so only on stderr."""
+    """Any image file as RGB uint8, or one InputError line naming it. A JPEG cut short is refused
+    before it is decoded (libjpeg would fill the rest grey and say so only on stderr), one whose
+    data libjpeg finds corrupt when it is decoded; what the decoders print goes to no terminal."""
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
-    if data[:2] == _SOI:
+    if not data:
+        raise InputError(f"{path}: cannot be read as an image (an empty file)")
+    jpeg = data[:2] == _SOI
+    if jpeg:
         problem = jpeg_problem(io.BytesIO(data))
         if problem:
             raise InputError(f"{path}: {problem}")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    with decoder_messages() as messages:
+        try:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV decodes
+            too_big = "CV_IO_MAX_IMAGE_PIXELS" in str(exc)
+            raise InputError(f"{path}: cannot be read as an image ("
+                             f"{'its header claims more than 2^30 pixels' if too_big else 'OpenCV refused it'})") from None
     if image is None:
-        raise InputError(f"{path}: cannot be read as an image" + ("" if data else " (an empty file)"))
+        raise InputError(f"{path}: cannot be read as an image")
+    if jpeg and messages:
+        raise InputError(f"{path}: corrupt JPEG (libjpeg: {messages[0]}); copy or export it again")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+@contextmanager
+def decoder_messages() -> Iterator[list[str]]:
+    """The lines C decoders (libjpeg, libpng, OpenCV's video readers) write on stderr within the
+    block, collected when it ends instead of reaching the terminal or a log: libjpeg's warnings
+    are its only sign of corrupt data. Only around a decode: a progress bar inside is silenced too."""
+    global _sink
+    lines: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:   # no stderr at all (a daemon closed it): nothing to keep clean
+        yield lines
+        return
+    _sink = _sink or tempfile.TemporaryFile()  # one for the process: a new one per frame costs 0.4 ms
+    _sink.seek(0)
+    _sink.truncate()
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    if sys.stderr is not None:
+        sys.stderr.flush()
+    os.dup2(_sink.fileno(), 2)
+    try:
+        yield lines
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        cv2.utils.logging.setLogLevel(level)
+        _sink.seek(0)
+        lines.extend(line for line in _sink.read().decode(errors="replace").splitlines() if line.strip())
+
+
+_sink: IO[bytes] | None = None
 
 
 _SOI, _EOI, _SOS = b"\xff\xd8", b"\xff\xd9", 0xDA

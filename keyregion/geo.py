@@ -10,25 +10,25 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 import pyproj
 import rasterio
 from affine import Affine
 from rasterio.crs import CRS as RasterioCRS  # noqa: N811
-from rasterio.errors import RasterioIOError
+from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.windows import Window
 
 from .errors import InputError
-from .fileio import atomic_path
-from .text import loads_json
+from .fileio import atomic_path, read_json
+from .flight import read_image
 
 FloatOrArray = float | np.ndarray
 Pair = tuple[FloatOrArray, FloatOrArray]
@@ -39,6 +39,8 @@ EARTH_RADIUS_M = 6378137.0
 """Radius of the EPSG:3857 sphere."""
 MAX_MERCATOR_LAT = math.degrees(math.atan(math.sinh(math.pi)))
 """Latitude (about 85.0511 deg) at which the square Web Mercator world ends."""
+MAX_MAP_PIXELS = 2**36
+"""Maps are read in tiles, so they may be large; a header claiming more is a broken or hostile file."""
 
 _WGS84 = pyproj.CRS.from_epsg(4326)
 _GEOD = pyproj.Geod(ellps="WGS84")
@@ -285,7 +287,13 @@ class ReferenceMap:
     @classmethod
     def _open_geotiff(cls, path: Path) -> ReferenceMap:
         try:
-            with rasterio.open(path) as src:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NotGeoreferencedWarning)  # refused below, in one line
+                src = rasterio.open(path)
+            with src:
+                if src.width * src.height > MAX_MAP_PIXELS:
+                    raise MapError(f"{path}: {src.width}×{src.height} px is more than keyregion reads (2^36 px, "
+                                   "e.g. 262144×262144); crop the map to the area flown")
                 if src.crs is None or src.transform.is_identity:
                     raise MapError(
                         f"{path}: GeoTIFF has no CRS/geotransform; re-export it georeferenced"
@@ -312,21 +320,18 @@ class ReferenceMap:
                 f"{path}: no georeference; create {candidates[0].name} beside it with keys "
                 "center_lat, center_lon, zoom, grid, tile_size (or use a GeoTIFF)"
             )
+        doc = read_json(anchor_path, MapError)
         try:
-            anchor = MercatorAnchor.from_json(loads_json(anchor_path.read_text()))
-        except ValueError as exc:
+            anchor = MercatorAnchor.from_json(doc)
+        except (TypeError, ValueError) as exc:
             raise MapError(f"{anchor_path}: invalid anchor for {path.name}: {exc}") from None
-        data = np.fromfile(path, np.uint8)
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None  # a cut file: None, no libjpeg warning
-        if bgr is None:
-            raise MapError(f"{path}: cannot decode image")
-        height, width = bgr.shape[:2]
+        image = read_image(path)  # a cut or corrupt image is refused as a frame would be
+        height, width = image.shape[:2]
         if anchor.size not in (None, (width, height)):
             raise MapError(
                 f"{path}: image is {width}x{height} but {anchor_path.name} "
                 f"(grid={anchor.grid}) implies {anchor.size[0]}x{anchor.size[1]}"
             )
-        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         transform = anchor.transform(width, height)
         return cls(width, height, transform, "EPSG:3857", image=image, path=path, anchor=anchor)
 

@@ -73,6 +73,26 @@ def raised_as_exceptions(prog: str) -> Iterator[None]:
                 signal.signal(s, handler)
 
 
+def exit_on_signals(prog: str) -> None:
+    """Until a command installs its own handling (`raised_as_exceptions`), each of SIGNALS ends
+    the process with one line and 128 + the signal, as `SystemExit` (no traceback). For the
+    seconds before any output exists: `python -m keyregion.cli.<command>` imports torch,
+    OpenCV and SAHI before any of the command runs. Ignored signals stay ignored."""
+    global _prog
+    _prog = prog
+    for s in SIGNALS:
+        if signal.getsignal(s) is not signal.SIG_IGN:
+            signal.signal(s, _exit)
+
+
+def _exit(signum: int, _frame) -> None:
+    os.write(2, f"{_prog}: {_WORDS.get(signum, f'signal {signum}')}\n".encode())
+    for s in SIGNALS:  # a second signal while this one unwinds ends the process at once
+        if signal.getsignal(s) is _exit:
+            signal.signal(s, signal.SIG_DFL)
+    raise SystemExit(128 + signum)
+
+
 @contextmanager
 def deferred() -> Iterator[None]:
     """Hold a signal that arrives inside the block (a few renames that must all happen) and raise

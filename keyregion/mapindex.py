@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,10 +24,11 @@ import numpy as np
 import pyproj
 
 from .errors import InputError
-from .fileio import atomic_path
+from .fileio import atomic_path, parse_json
 from .geo import ReferenceMap
 from .matchers import MATCHERS, Features, Matcher, make_matcher, radius_nms
 from .progress import bar as progress_bar
+from .text import typed
 
 INDEX_FORMAT = "keyregion-map-index"
 INDEX_VERSION = 1
@@ -57,12 +60,14 @@ class IndexConfig:
     levels: int = 1
     bucket_px: int = 128
 
-    def __post_init__(self) -> None:
-        if self.tile_px < 64 or not 0.0 <= self.overlap < 0.9:
+    def __post_init__(self) -> None:  # written so that NaN fails each check
+        if not (self.tile_px >= 64 and 0.0 <= self.overlap < 0.9):
             raise InputError(f"index tiles must be >= 64 px with overlap in [0, 0.9), "
                              f"got {self.tile_px}, {self.overlap}")
-        if self.levels < 1 or self.bucket_px < 8 or self.features_per_mpx <= 0:
+        if not (self.levels >= 1 and self.bucket_px >= 8 and 0 < self.features_per_mpx < math.inf):
             raise InputError("index levels must be >= 1, bucket_px >= 8 and features_per_mpx > 0")
+        if not 0.0 <= self.nms_radius_px < math.inf:
+            raise InputError(f"index nms_radius_px must be a radius >= 0 px, got {self.nms_radius_px}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,65 @@ def _probe(ref_map: ReferenceMap) -> np.ndarray:
     return np.asarray(out, float)
 
 
+@dataclass(frozen=True)
+class _MapHeader:
+    """What an index file records of its map (see `_map_meta`), as it must be to be used."""
+
+    width: int
+    height: int
+    transform: tuple[float, float, float, float, float, float]
+    crs: str
+    gsd_m: float
+    source: str | None
+    probe: tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True)
+class _MatcherHeader:
+    """An engine's fingerprint as an index file records it (`Matcher.fingerprint`)."""
+
+    name: str
+    config: dict
+    preprocess: dict
+
+
+def _header_problem(meta: object) -> str | None:
+    """Why an index file's JSON header cannot be used (None if it can)."""
+    if not isinstance(meta, dict):
+        return "its header is not a JSON object"
+    if meta.get("format") != INDEX_FORMAT or meta.get("version") != INDEX_VERSION:
+        return f"format {meta.get('format')} v{meta.get('version')} is not {INDEX_FORMAT} v{INDEX_VERSION}"
+    try:
+        typed(IndexConfig, meta.get("config"), "config")  # IndexConfig checks its own ranges
+        m = typed(_MapHeader, meta.get("map"), "map")
+        typed(_MatcherHeader, meta.get("matcher"), "matcher")
+        pyproj.CRS.from_wkt(m.crs)
+    except (ValueError, pyproj.exceptions.CRSError) as exc:
+        return f"its header is damaged ({exc})"
+    if m.width <= 0 or m.height <= 0 or m.gsd_m <= 0 or len(m.probe) != _PROBE_GRID**2:
+        return f"its header is damaged (map {m.width}x{m.height} px at {m.gsd_m} m/px, {len(m.probe)} probes)"
+    if meta["matcher"]["name"] not in MATCHERS:
+        return f"its engine {meta['matcher']['name']!r} is not one of {', '.join(index_engines())}"
+    return None
+
+
+def _arrays_problem(arrays: dict[str, np.ndarray], levels: int) -> str | None:
+    """Why an index file's arrays cannot be used together (None if they can)."""
+    kp, desc, scores, lv = (arrays[k] for k in ("keypoints", "descriptors", "scores", "levels"))
+    n = len(kp) if kp.ndim else -1
+    if kp.ndim != 2 or kp.shape[1] != 2 or kp.dtype.kind != "f":
+        return f"keypoints are {kp.dtype} {kp.shape}, not N x 2 floats"
+    if desc.ndim != 2 or len(desc) != n or desc.dtype.kind not in "fiu":
+        return f"descriptors are {desc.dtype} {desc.shape}, not {n} rows of numbers"
+    if scores.shape != (n,) or scores.dtype.kind not in "fiu" or lv.shape != (n,) or lv.dtype.kind not in "iu":
+        return f"scores {scores.dtype} {scores.shape} and levels {lv.dtype} {lv.shape} do not fit {n} keypoints"
+    if not (np.isfinite(kp).all() and np.isfinite(desc).all() and np.isfinite(scores).all()):
+        return "keypoints, descriptors or scores hold NaN or infinity"
+    if n and not (lv.min() >= 0 and lv.max() < levels):
+        return f"levels {lv.min()}..{lv.max()} are outside the {levels} pyramid level(s) of its config"
+    return None
+
+
 def _owner(x: np.ndarray, stride: float, overlap_px: float, n: int) -> np.ndarray:
     """Index of the tile whose core holds coordinate x (cores tile the axis without overlap)."""
     return np.clip(np.floor((x - overlap_px / 2) / stride), 0, n - 1).astype(int)
@@ -115,8 +179,8 @@ class MapIndex:
     level of feature i (level l was extracted on the map downsampled by 2**l).
     """
 
-    def __init__(self, features: Features, levels: np.ndarray, meta: dict) -> None:
-        self.meta = meta
+    def __init__(self, features: Features, levels: np.ndarray, meta: dict, source: str = "map index") -> None:
+        self.meta, self.source = meta, source
         self.bucket_px = int(meta["config"]["bucket_px"])
         self.n_levels = int(meta["config"]["levels"])
         self.width, self.height = int(meta["map"]["width"]), int(meta["map"]["height"])
@@ -230,23 +294,37 @@ class MapIndex:
 
     @classmethod
     def load(cls, path: str | Path, ref_map: ReferenceMap | None = None, matcher: Matcher | None = None) -> MapIndex:
-        """Read an index; with `ref_map`/`matcher`, refuse one built for another map or engine."""
+        """Read an index (plain arrays, never a pickle) and check it whole, so that a cut or
+        hand-edited file is one line naming it; with `ref_map`/`matcher`, refuse one built for
+        another map or engine."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not an .npz archive")
+            with data:
+                header = data["meta"]
                 arrays = {k: data[k] for k in ("keypoints", "descriptors", "scores", "levels")}
-        except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"{path}: not a keyregion map index ({exc}); rebuild it") from None
-        if meta.get("format") != INDEX_FORMAT or meta.get("version") != INDEX_VERSION:
-            raise InputError(f"{path}: format {meta.get('format')} v{meta.get('version')} is not "
-                             f"{INDEX_FORMAT} v{INDEX_VERSION}; rebuild the index")
-        index = cls(Features(arrays["keypoints"], arrays["descriptors"], arrays["scores"]), arrays["levels"], meta)
-        index.check(ref_map, matcher, source=str(path))
+        except KeyError as exc:
+            raise InputError(f"{path}: not a keyregion map index (no array {exc}); rebuild it with kr-index") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+            raise InputError(f"{path}: not a keyregion map index ({exc}); rebuild it with kr-index") from None
+        if header.dtype.kind != "U" or header.ndim != 0:
+            raise InputError(f"{path}: not a keyregion map index (its header is not text); rebuild it with kr-index")
+        meta = parse_json(str(header), f"{path}: its header")
+        problem = _header_problem(meta) or _arrays_problem(arrays, meta["config"]["levels"])
+        if problem:
+            raise InputError(f"{path}: {problem}; rebuild it with kr-index")
+        index = cls(Features(arrays["keypoints"], arrays["descriptors"], arrays["scores"]), arrays["levels"], meta,
+                    str(path))
+        index.check(ref_map, matcher)
         return index
 
-    def check(self, ref_map: ReferenceMap | None = None, matcher: Matcher | None = None, source: str = "index") -> None:
-        """Raise InputError when this index does not describe `ref_map` as `matcher` sees it."""
+    def check(self, ref_map: ReferenceMap | None = None, matcher: Matcher | None = None,
+              source: str | None = None) -> None:
+        """Raise InputError when this index does not describe `ref_map` as `matcher` sees it
+        (the message names `source`, by default the index's file)."""
+        source = source or self.source
         if ref_map is not None:
             m = self.meta["map"]
             problems = []
@@ -273,7 +351,13 @@ class MapIndex:
     def matcher(self) -> Matcher:
         """The engine this index was built with, configured as it was."""
         fp = self.meta["matcher"]
-        return make_matcher(fp["name"], **fp["config"], **fp["preprocess"])
+        try:
+            return make_matcher(fp["name"], **fp["config"], **fp["preprocess"])
+        except InputError:
+            raise
+        except (TypeError, ValueError) as exc:  # settings edited in the file
+            raise InputError(f"{self.source}: its engine settings cannot be used ({exc}); rebuild it with "
+                             "kr-index") from None
 
 
 __all__ = ["INDEX_FORMAT", "INDEX_VERSION", "IndexConfig", "MapIndex", "MapWindow", "index_engines"]

@@ -8,8 +8,14 @@ carrying escape sequences must not retitle or clear the terminal it is printed o
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
+import math
+import types
+import typing
 import unicodedata
+from numbers import Integral, Real
 from typing import Any
 
 MAX_JSON_DEPTH = 64   # keyregion's own files nest at most ~6 deep
@@ -44,6 +50,67 @@ def _check_depth(doc: Any) -> None:
             if _CONTAINERS.intersection(map(type, children)):
                 deeper.extend(c for c in children if type(c) in _CONTAINERS)
         level, depth = deeper, depth + 1
+
+
+def typed(hint: Any, value: Any, where: str) -> Any:
+    """A parsed JSON value as the type `hint` says, checked all the way down: a dataclass (from
+    an object; keys it has no field for are ignored), `tuple[X, ...]` or `tuple[X, Y]` (from a
+    list or tuple), `X | None`, a finite float, an int, a str, a bool or a dict (taken as it is). A
+    ValueError names `where` the value is not, so that a hand-edited file fails when it is
+    read, not as a TypeError deep in the work."""
+    if hint in _SCALARS:
+        return _scalar(hint, value, where)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected an object, got {_kind(value)}")
+        kwargs = {}
+        for name, field_hint, required in _fields(hint):
+            if name in value:
+                kwargs[name] = typed(field_hint, value[name], f"{where}.{name}")
+            elif required:
+                raise ValueError(f"{where}: missing {name!r}")
+        return hint(**kwargs)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        return typed(next(a for a in args if a is not type(None)), value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {_kind(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
+            raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(typed(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    raise TypeError(f"typed() does not know {hint!r}")
+
+
+_SCALARS = {float: "a finite number", int: "an integer", str: "a string", bool: "true or false", dict: "an object"}
+
+
+def _scalar(hint: type, value: Any, where: str) -> Any:
+    kind = type(value)
+    number = kind is float or kind is int or (isinstance(value, Real) and kind is not bool)  # JSON's true is not 1
+    if hint is float and number and math.isfinite(value):
+        return float(value)
+    if hint is int and number and isinstance(value, Integral):
+        return int(value)
+    if hint not in (float, int) and isinstance(value, hint):
+        return value
+    raise ValueError(f"{where}: expected {_SCALARS[hint]}, got {_kind(value)}")
+
+
+@functools.cache
+def _fields(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """(name, type, required) of each field: the annotations evaluated once per class, not per car."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name], f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                 for f in dataclasses.fields(cls))
+
+
+def _kind(value: Any) -> str:
+    return "an object" if isinstance(value, dict) else "a list" if isinstance(value, (list, tuple)) else repr(value)[:40]
 
 
 def printable(value: Any) -> str:

@@ -77,6 +77,18 @@ def mode(path: Path) -> int:
     return stat.S_IMODE(path.stat().st_mode)
 
 
+def test_an_output_path_the_user_cannot_write_is_bad_input_naming_the_folder(tmp_path):
+    (tmp_path / "file").write_text("in the way")
+    with pytest.raises(InputError, match=f"^{tmp_path / 'file'}: cannot write there \\(a file is in the way\\)"):
+        write_json(tmp_path / "file" / "out.json", {})
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    if os.access(locked, os.W_OK):   # root writes anywhere
+        return
+    with pytest.raises(InputError, match=f"^{locked}: cannot write there \\(Permission denied\\)"):
+        write_json(locked / "out.json", {})
+
+
 def test_new_files_get_the_umask_mode_and_a_replaced_one_keeps_its_own(tmp_path, umask_022):
     write_json(tmp_path / "new.json", {})
     assert mode(tmp_path / "new.json") == 0o644  # 0666 & ~umask, as `open` would make it (not mkstemp's 0600)

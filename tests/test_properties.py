@@ -1,6 +1,7 @@
 """Properties of the parsers and the geometry, over inputs hypothesis makes up, and the fuzz
-target of the readers: whatever bytes or document they get, they return or raise InputError,
-never anything else (the CLI turns anything else into exit 1, "failed").
+target of the readers (JSON and CSV files, images, SRT logs, detections, dictionaries, world
+files, map index headers): whatever bytes or document they get, they return or raise
+InputError, never anything else (the CLI turns anything else into exit 1, "failed").
 
 Deterministic (`derandomize`, no example database) and small, so CI runs it in seconds; for a
 longer, random hunt: `KEYREGION_FUZZ_EXAMPLES=5000 pytest tests/test_properties.py`.
@@ -27,9 +28,13 @@ from keyregion.camera import Intrinsics, Pose, ground_to_image, image_to_ground
 from keyregion.detection.files import read_detections
 from keyregion.dictionary import IdentityDictionary, rectangle_latlon, validate
 from keyregion.errors import InputError
+from keyregion.fileio import parse_json
 from keyregion.flight import TELEMETRY_COLUMNS, jpeg_problem, read_image, read_truth
-from keyregion.geo import LocalFrame, MercatorAnchor, ground_distance_m
+from keyregion.geo import LocalFrame, MercatorAnchor, ReferenceMap, ground_distance_m
 from keyregion.importers import read_srt
+from keyregion.mapindex import MapIndex
+from keyregion.matchers import make_matcher
+from keyregion.sim.world import load_world
 from keyregion.text import MAX_JSON_DEPTH, loads_json, printable
 from tests.test_dictionary import make_dictionary
 
@@ -74,6 +79,20 @@ def test_json_nested_too_deep_is_a_value_error_never_a_recursion_error(depth, br
     text = inner * depth + ("1" if opening == "{" else "") + closing * depth
     with pytest.raises(ValueError, match="nested deeper"):
         loads_json(text)
+
+
+json_tokens = st.text(alphabet=st.sampled_from(list('[]{}":, 0123456789.eE-+nultrefasNaIiy\\\ufeff')), max_size=40)
+
+
+@FUZZ
+@given(json_tokens.map(str.encode) | st.binary(max_size=60))
+def test_any_bytes_as_a_json_file_are_a_document_or_input_error_naming_it(data):
+    try:
+        doc = parse_json(data, "x.json")
+    except InputError as exc:
+        assert str(exc).startswith("x.json: ") and "\n" not in str(exc)
+        return
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc   # what is read is plain, finite JSON
 
 
 # -- frames -----------------------------------------------------------------------------------
@@ -122,6 +141,18 @@ def test_any_truth_csv_is_read_or_refused_as_input_error(rows):
 
 
 @FUZZ
+@given(st.binary(max_size=300))
+def test_any_bytes_as_a_csv_table_are_read_or_refused_as_input_error(data):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "truth.csv"
+        path.write_bytes(",".join(TELEMETRY_COLUMNS[:6]).encode() + b"\n" + data)
+        try:
+            read_truth(path)
+        except InputError:
+            pass
+
+
+@FUZZ
 @given(json_values)
 def test_any_detections_document_is_read_or_refused_as_input_error(doc):
     with tempfile.TemporaryDirectory() as tmp:
@@ -147,6 +178,20 @@ def test_any_srt_text_is_read_or_refused_as_input_error(lines):
             pass
 
 
+def _changed(doc: dict, changes) -> dict:
+    """A copy of `doc` with each (path, value) set; a path an earlier change cut off is skipped."""
+    doc = copy.deepcopy(doc)
+    for path, value in changes:
+        target = doc
+        try:
+            for key in path[:-1]:
+                target = target[key]
+            target[path[-1]] = value
+        except (KeyError, IndexError, TypeError):
+            continue
+    return doc
+
+
 _DOC = make_dictionary(n_detections=2).to_json()
 
 
@@ -168,17 +213,72 @@ _PLACES = [path for path, _ in _leaves(_DOC)]
 @FUZZ
 @given(st.lists(st.tuples(st.sampled_from(_PLACES), json_values), min_size=1, max_size=3))
 def test_a_dictionary_with_any_values_changed_validates_and_loads_or_is_refused(changes):
-    doc = copy.deepcopy(_DOC)
-    for path, value in changes:
-        target = doc
-        for key in path[:-1]:
-            target = target[key]
-        target[path[-1]] = value
+    doc = _changed(_DOC, changes)
     try:
         validate(copy.deepcopy(doc))
     except InputError:
         return
     IdentityDictionary.from_json(doc).summary()   # what validate accepts, loading uses
+
+
+@pytest.fixture(scope="module")
+def world_doc(small_world) -> tuple[Path, dict]:
+    return small_world, json.loads((small_world / "world.json").read_text())
+
+
+_WORLD_PLACES = [("config", "size_m"), ("config", "lat"), ("cars", 0, "e"), ("cars", 0, "rgb"), ("cars", 1),
+                 ("reference_cars", 0, "kind"), ("light", "tint"), ("light", "sun_elevation_deg"),
+                 ("scene", "roads", 0, "points"), ("scene", "lots", 0, "stalls", 0, "e"), ("scene", "trees"),
+                 ("scene", "buildings", 0, "hvac"), ("scene", "width_m"), ("version",), ("cars",)]
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.sampled_from(_WORLD_PLACES), json_values), min_size=1, max_size=3))
+def test_a_world_file_with_any_values_changed_loads_whole_or_is_refused(world_doc, changes):
+    source, doc = world_doc
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        for name in ("ground.tif", "preview.png"):
+            (root / name).symlink_to(source / name)
+        (root / "world.json").write_text(json.dumps(_changed(doc, changes)))
+        try:
+            world = load_world(root)
+        except InputError:
+            return
+    assert all(isinstance(c.e, float) and math.isfinite(c.e) and len(c.rgb) == 3 for c in world.cars)
+    assert 100.0 <= world.config.size_m <= 2000.0
+
+
+@pytest.fixture(scope="module")
+def index_file(tmp_path_factory) -> tuple[Path, dict, dict]:
+    """A small SIFT map index on disk, with its header and arrays."""
+    from affine import Affine
+
+    image = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8), (5, 5), 1.5)
+    ref_map = ReferenceMap.from_array(image, Affine(0.3, 0, 320000, 0, -0.3, 4430000), "EPSG:32617")
+    path = MapIndex.build(ref_map, make_matcher("sift")).save(tmp_path_factory.mktemp("index") / "index.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    return path, json.loads(str(arrays.pop("meta"))), arrays
+
+
+_INDEX_PLACES = [("config", "levels"), ("config", "bucket_px"), ("config", "tile_px"), ("map", "width"),
+                 ("map", "transform"), ("map", "crs"), ("map", "gsd_m"), ("map", "probe"), ("matcher", "name"),
+                 ("matcher", "config"), ("format",), ("map",)]
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.sampled_from(_INDEX_PLACES), json_values), min_size=1, max_size=3))
+def test_a_map_index_with_any_header_values_changed_loads_or_is_refused(index_file, changes):
+    path, meta, arrays = index_file
+    with tempfile.TemporaryDirectory() as tmp:
+        changed = Path(tmp) / "index.npz"
+        np.savez(changed, **arrays, meta=np.array(json.dumps(_changed(meta, changes))))
+        try:
+            index = MapIndex.load(changed)
+        except InputError:
+            return
+    index.window((128.0, 128.0), 64.0)   # what loads can be queried
 
 
 # -- geometry ---------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Signals, sent to real processes: Ctrl-C (SIGINT) and SIGTERM, during the seconds of heavy
 imports at start-up and in the middle of a run, end a command with exit status 130 / 143 and one
 line, no traceback, no output and no leftovers; a signal during the renames of a commit waits
-for them. The processes run what the kr-* console scripts run (`keyregion.cli:kr_…`)."""
+for them. The processes run what the kr-* console scripts run (`keyregion.cli:kr_…`), or
+`python -m keyregion.cli.<command>`."""
 
 from __future__ import annotations
 
@@ -56,16 +57,28 @@ def in_heavy_imports(proc: subprocess.Popen) -> bool:
         return False
 
 
-@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc to see the imports")
-@pytest.mark.parametrize("signum, code, word", ENDINGS, ids=ids)
-def test_a_signal_during_the_start_up_imports_ends_with_one_line(signum, code, word):
-    proc = start("kr_locate", "--help")
+def signalled_in_heavy_imports(proc: subprocess.Popen, signum: int) -> tuple[int, str]:
     deadline = time.monotonic() + 60
     while not in_heavy_imports(proc) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
     proc.send_signal(signum)
-    returncode, err = ended(proc)
+    return ended(proc)
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc to see the imports")
+@pytest.mark.parametrize("signum, code, word", ENDINGS, ids=ids)
+def test_a_signal_during_the_start_up_imports_ends_with_one_line(signum, code, word):
+    returncode, err = signalled_in_heavy_imports(start("kr_locate", "--help"), signum)
     assert (returncode, err.splitlines()) == (code, [f"kr-locate: {word}"]), err
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc to see the imports")
+@pytest.mark.parametrize("signum, code, word", ENDINGS, ids=ids)
+def test_python_m_a_command_ends_as_its_console_script_on_a_signal_during_the_imports(signum, code, word):
+    proc = subprocess.Popen([sys.executable, "-m", "keyregion.cli.map", "--help"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    returncode, err = signalled_in_heavy_imports(proc, signum)
+    assert (returncode, err.splitlines()) == (code, [f"kr-map: {word}"]), err
 
 
 @pytest.mark.parametrize("signum, code, word", ENDINGS, ids=ids)

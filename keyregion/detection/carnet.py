@@ -10,6 +10,7 @@ SAHI sliced inference on a CPU. Weights are trained on simulator renders only, b
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -136,7 +137,9 @@ def load_carnet(path: str | Path | None = None) -> CarNet:
     path = Path(path) if path is not None else WEIGHTS_PATH
     model = CarNet()
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a foreign pickle protocol: the file is judged below
+            warnings.simplefilter("ignore", UserWarning)
+            state = torch.load(path, map_location="cpu", weights_only=True)
         model.load_state_dict(state)
     except FileNotFoundError:
         raise InputError(f"car detector weights {path} are missing; regenerate them with: {TRAIN_COMMAND}") from None

@@ -16,9 +16,8 @@ import math
 from pathlib import Path
 
 from ..errors import InputError
-from ..fileio import write_json
+from ..fileio import read_json, write_json
 from ..flight import frame_name
-from ..text import loads_json
 from .sliced import Detection
 
 
@@ -51,12 +50,9 @@ def read_detections(path: str | Path) -> dict[str, list[Detection]]:
 
 
 def _load(path: Path):
-    try:
-        return loads_json(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: detections file not found") from None
-    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not path.exists():
+        raise InputError(f"{path}: detections file not found")
+    return read_json(path)
 
 
 def _entries(entries, path: Path, name: str) -> list[Detection]:
@@ -80,12 +76,15 @@ def _entry(entry, path: Path, name: str, index: int) -> Detection:
     if not _is_box(box) or not (box[2] > box[0] and box[3] > box[1]):
         raise InputError(f"{where}: box {box!r} is not four finite numbers with x2 > x1 and y2 > y1")
     score = entry.get("score", 1.0)
-    if not isinstance(score, int | float) or not 0.0 <= score <= 1.0:
+    if not _is_number(score) or not 0.0 <= score <= 1.0:
         raise InputError(f"{where}: score {score!r} must be a number in [0, 1]")
     label = entry.get("class", entry.get("category_name", "car"))
     return Detection(tuple(float(v) for v in box), float(score), str(label))
 
 
 def _is_box(box) -> bool:
-    return (isinstance(box, list) and len(box) == 4
-            and all(isinstance(v, int | float) and math.isfinite(v) for v in box))
+    return isinstance(box, list) and len(box) == 4 and all(_is_number(v) and math.isfinite(v) for v in box)
+
+
+def _is_number(value) -> bool:
+    return type(value) in (int, float)  # not a bool: JSON's true is no score or coordinate

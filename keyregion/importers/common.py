@@ -3,6 +3,7 @@ finishing step that writes telemetry.csv and flight.json and sums up the import.
 
 from __future__ import annotations
 
+import io
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -11,11 +12,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 from scipy.spatial.transform import Rotation
 
 from ..camera import Intrinsics
 from ..errors import InputError
-from ..flight import TELEMETRY_COLUMNS, TelemetryRow, checked_rows, frame_name, write_metadata, write_rows
+from ..flight import (TELEMETRY_COLUMNS, TelemetryRow, checked_rows, frame_name, jpeg_problem, read_image, write_metadata,
+                      write_rows)
 from ..progress import bar
 
 # The common DJI wide lens is 24 mm full-frame equivalent: 2 atan(18 / 24) = 73.7 deg across
@@ -87,13 +90,17 @@ class FrameWriter:
         return self.max_width, max(1, round(height * self.max_width / width))
 
     def write_file(self, frame: int, path: Path, width: int, height: int) -> None:
+        """The image at `path` as frame `frame`; one cut short, or not of the size its header gave
+        (`width` × `height`), is refused here, so that an import never writes a frame that the
+        flight would be refused for."""
         if path.suffix.lower() in PHOTO_SUFFIXES and self.size(width, height) == (width, height):
-            (self.frames / frame_name(frame)).write_bytes(path.read_bytes())
+            data = path.read_bytes()
+            problem = jpeg_problem(io.BytesIO(data), (width, height))
+            if problem:
+                raise InputError(f"{path}: {problem}")
+            (self.frames / frame_name(frame)).write_bytes(data)
             return
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise InputError(f"{path}: cannot be read as an image")
-        self.write_image(frame, image)
+        self.write_image(frame, cv2.cvtColor(read_image(path), cv2.COLOR_RGB2BGR))
 
     def write_image(self, frame: int, image_bgr: np.ndarray) -> None:
         height, width = image_bgr.shape[:2]
@@ -133,7 +140,9 @@ def finish(root: Path, out: Path, camera: Intrinsics, fps: float, source: str, n
     """Write telemetry.csv and flight.json into the folder being built; summarise. The rows are
     checked as `Flight.open` will check them, so an import never writes a flight that is refused."""
     warnings = list(warnings)
-    rows = list(checked_rows((f"{source}, frame {row.frame}", row) for row in _above_ground(rows, warnings)))
+    files = {f["frame"]: f["file"] for f in frames if "file" in f}   # photos and params name their image
+    rows = list(checked_rows((f"{source}, frame {row.frame}" + (f" ({files[row.frame]})" if row.frame in files else ""),
+                              row) for row in _above_ground(rows, warnings)))
     write_rows(root / "telemetry.csv", rows, TELEMETRY_COLUMNS)
     write_metadata(root, camera, fps, source, " ".join(notes), frames=frames)
     with_gps = sum(row.lat is not None and row.lon is not None for row in rows)
@@ -155,6 +164,15 @@ def note_missing_gps(rows: Sequence[TelemetryRow], warnings: list[str], what: st
     missing = sum(row.lat is None or row.lon is None for row in rows)
     if missing:
         warnings.append(f"{missing} of {len(rows)} {what} have no GPS position (lat/lon left empty)")
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the image's header (Pillow reads no pixels), or one InputError line."""
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except (UnidentifiedImageError, OSError) as exc:
+        raise InputError(f"{path}: cannot be read as an image ({exc})") from None
 
 
 def image_folder(src: Path) -> Path:

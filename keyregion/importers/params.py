@@ -3,11 +3,10 @@
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from pathlib import Path
-
-from PIL import Image
 
 from ..errors import InputError
 from ..fileio import atomic_folder
@@ -18,6 +17,7 @@ from .common import (
     TelemetryError,
     finish,
     image_folder,
+    image_size,
     lens_camera,
     note_missing_gps,
     parse_number,
@@ -68,7 +68,7 @@ def import_params(src_dir: str | Path, out: str | Path, *, params_dir: str | Pat
     src_dir, out = Path(src_dir), Path(out)
     image_dir = image_folder(src_dir)
     params_dir = Path(params_dir) if params_dir else src_dir / "params" if (src_dir / "params").is_dir() else image_dir
-    if fps <= 0:
+    if not 0 < fps < math.inf:
         raise InputError(f"--fps {fps}: give a rate > 0")
     images = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in PARAM_IMAGE_SUFFIXES)
     if not images:
@@ -78,10 +78,7 @@ def import_params(src_dir: str | Path, out: str | Path, *, params_dir: str | Pat
     orphans = sorted(set(params) - {p.stem for p in images})
     if orphans:
         warnings.append(f"{len(orphans)} parameter file(s) without an image skipped: {', '.join(orphans)}")
-    sizes = {}
-    for path in images:
-        with Image.open(path) as image:
-            sizes[path] = image.size
+    sizes = {path: image_size(path) for path in images}
     if len(set(sizes.values())) > 1:
         raise InputError(f"{image_dir}: images of more than one size; import each camera into its own flight folder")
     rows = [read_params(params[path.stem], frame, frame / fps) if path.stem in params

@@ -8,6 +8,7 @@ and where no attitude is recorded the heading comes from the GPS track (camera n
 
 from __future__ import annotations
 
+import io
 import math
 import re
 import time
@@ -23,7 +24,7 @@ from PIL import ExifTags, Image, UnidentifiedImageError
 from ..camera import Intrinsics
 from ..errors import InputError
 from ..fileio import atomic_folder
-from ..flight import TelemetryRow
+from ..flight import TelemetryRow, jpeg_problem
 from ..geo import bearing_deg, ground_distance_m
 from .common import (
     PHOTO_SUFFIXES,
@@ -155,8 +156,11 @@ def _gps_altitude(gps: dict, where: str) -> float | None:
 
 
 def read_photo(path: Path) -> Photo:
-    """EXIF (Pillow) and DJI XMP of one photo; raises InputError if it is not an image."""
+    """EXIF (Pillow) and DJI XMP of one photo; raises InputError if it is not an image or is cut short."""
     data = path.read_bytes()
+    problem = jpeg_problem(io.BytesIO(data)) if data[:2] == b"\xff\xd8" else None
+    if problem:
+        raise InputError(f"{path}: {problem}")
     try:
         with Image.open(path) as image:
             width, height = image.size

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..fileio import atomic_folder, read_csv_rows
-from ..flight import TelemetryRow
+from ..flight import TelemetryRow, angle_problem, decoder_messages
 from .common import (
     FrameWriter,
     ImportSummary,
@@ -87,6 +87,10 @@ def _srt_block(lines: list[tuple[int, str]], path: Path, number: int) -> Telemet
         raise TelemetryError(f"{path} line {line_no}: latitude {lat} / longitude {lon} out of range")
     heading = roll = pitch = None
     if {"gb_yaw", "gb_pitch", "gb_roll"} <= set(values):
+        gimbal = TelemetryRow(number, 0.0, heading_deg=values["gb_yaw"], roll_deg=values["gb_roll"],
+                              pitch_deg=values["gb_pitch"])
+        if problem := angle_problem(gimbal):
+            raise TelemetryError(f"{path} line {line_no}: gimbal {problem}")
         heading, pitch, roll = camera_attitude(values["gb_yaw"], values["gb_pitch"], values["gb_roll"])
     alt = values.get("alt_m", values.get("altitude"))
     start_s = int(h) * 3600 + int(m) * 60 + int(s) + int(ms.ljust(3, "0")) / 1000.0
@@ -104,6 +108,8 @@ def read_srt(path: str | Path) -> Telemetry:
         raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
     blocks: list[list[tuple[int, str]]] = [[]]
     for number, line in enumerate(text.splitlines(), start=1):
+        if "\0" in line:
+            raise TelemetryError(f"{path} line {number}: a NUL byte; this is not a subtitle text file")
         if line.strip():
             blocks[-1].append((number, line))
         elif blocks[-1]:
@@ -145,8 +151,10 @@ def read_telemetry_csv(path: str | Path) -> Telemetry:
             where = f"{path} line {number}"
             if not row["time_s"].strip():
                 raise TelemetryError(f"{where}: empty time_s")
-            values = {c: _optional(row.get(c), c, where) for c in columns}
-            samples.append(TelemetryRow(len(samples), **values))
+            sample = TelemetryRow(len(samples), **{c: _optional(row.get(c), c, where) for c in columns})
+            if problem := angle_problem(sample):  # before interpolation brings a heading into [0, 360)
+                raise TelemetryError(f"{where}: {problem}")
+            samples.append(sample)
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
     if not samples:
@@ -188,7 +196,7 @@ def _video_step(src_fps: float, every: int | None, fps: float | None) -> int:
             raise InputError(f"--every {every}: give a whole number >= 1")
         return every
     if fps is not None:
-        if fps <= 0:
+        if not 0 < fps < math.inf:
             raise InputError(f"--fps {fps}: give a rate > 0")
         return max(1, round(src_fps / fps))
     return 1
@@ -209,10 +217,11 @@ def import_video(file: str | Path, out: str | Path, *, srt: str | Path | None = 
     if not file.is_file():
         raise InputError(f"{file}: no such video file")
     log = read_srt(srt) if srt is not None else read_telemetry_csv(telemetry_csv) if telemetry_csv is not None else None
-    capture = cv2.VideoCapture(str(file))
+    with decoder_messages() as messages:  # a container parser's complaints: said in the refusal, if any
+        capture = cv2.VideoCapture(str(file))
     try:
         if not capture.isOpened():
-            raise InputError(f"{file}: cannot be opened as a video")
+            raise InputError(f"{file}: cannot be opened as a video" + (f" ({messages[0]})" if messages else ""))
         src_fps = capture.get(cv2.CAP_PROP_FPS)
         w, h = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if not src_fps or not math.isfinite(src_fps) or src_fps <= 0 or w <= 0 or h <= 0:
@@ -257,7 +266,8 @@ def _write_video_frames(capture: cv2.VideoCapture, writer: FrameWriter, step: in
     for index in progress_bar(_frame_indices(capture), progress, "reading video", total):
         if index % step:
             continue
-        ok, image = capture.retrieve()
+        with decoder_messages():  # a damaged frame ends the video here, without the decoder's words
+            ok, image = capture.retrieve()
         if not ok:
             break
         writer.write_image(len(kept), image)
@@ -268,6 +278,10 @@ def _write_video_frames(capture: cv2.VideoCapture, writer: FrameWriter, step: in
 def _frame_indices(capture: cv2.VideoCapture) -> Iterable[int]:
     """Grab (not decode) each frame in turn; the caller retrieves only those it keeps."""
     index = 0
-    while capture.grab():
+    while True:
+        with decoder_messages():
+            grabbed = capture.grab()
+        if not grabbed:
+            return
         yield index
         index += 1

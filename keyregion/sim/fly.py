@@ -75,13 +75,20 @@ class FlightConfig:
             (10.0 <= self.altitude_m <= 1000.0, f"altitude {self.altitude_m:.1f} m is out of range (10 to 1000 m)"),
             (0.5 <= self.speed_mps <= 40.0, f"speed {self.speed_mps} m/s is out of range (0.5 to 40)"),
             (0.05 <= self.fps <= 60.0, f"frame rate {self.fps} is out of range (0.05 to 60 fps)"),
-            (16 <= self.width <= 8192 and 16 <= self.height <= 8192, "frame size must be 16 to 8192 pixels"),
+            (16 <= self.width <= 8192 and 16 <= self.height <= 8192,
+             f"frame width × height {self.width}×{self.height} must be 16 to 8192 pixels each"),
             (10.0 <= self.hfov_deg <= 150.0, f"field of view {self.hfov_deg} deg is out of range (10 to 150)"),
             (self.blur == 0 or (self.blur % 2 == 1 and self.blur <= 31), f"blur {self.blur} must be 0 or an odd kernel size up to 31"),
             (1 <= self.jpeg_quality <= 100, "JPEG quality must be 1 to 100"),
             (0.0 <= self.camera_tilt_deg <= 45.0, "camera tilt must be 0 to 45 degrees"),
             (all(0.0 <= f <= 1.0 for f in (self.moved_fraction, self.removed_fraction, self.added_fraction)),
              "moved/removed/added fractions must be between 0 and 1"),
+            (0.0 <= self.noise_sigma <= 100.0, f"noise {self.noise_sigma} must be 0 to 100 grey levels"),
+            (0.05 <= self.exposure <= 10.0, f"exposure {self.exposure} must be 0.05 to 10"),
+            (0.0 <= self.gps_sigma_m <= 100.0, f"GPS sigma {self.gps_sigma_m} m must be 0 to 100 m"),
+            (0.0 <= self.attitude_jitter_deg <= 30.0,
+             f"attitude jitter {self.attitude_jitter_deg} deg must be 0 to 30 degrees"),
+            (self.area_m is None or 1.0 <= self.area_m <= 100_000.0, f"area {self.area_m} m must be 1 to 100000 m"),
         ]
         for ok, message in checks:
             if not ok:

@@ -22,6 +22,7 @@ from typing import Iterator, NamedTuple, Sequence
 import cv2
 import numpy as np
 
+from ..text import typed
 from .scene import CAR_KINDS, Car, ParkingLot, Road, Scene
 
 SHIFT = 6                                   # fractional bits of polygon vertices
@@ -47,8 +48,9 @@ class Light:
         return {**asdict(self), "tint": list(self.tint)}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Light":
-        return cls(**{**d, "tint": tuple(float(t) for t in d["tint"])})
+    def from_json(cls, d: dict, where: str = "light") -> "Light":
+        """Checked field by field (a ValueError names `where`): world files may be hand-edited."""
+        return typed(cls, d, where)
 
     @property
     def sun(self) -> np.ndarray:

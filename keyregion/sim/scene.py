@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..text import typed
+
 Point = tuple[float, float]
 
 # Body types: share of a US parking lot, length and width ranges (m), roof height (m).
@@ -61,10 +63,9 @@ class Car:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Car":
-        fields = {k: d[k] for k in cls.__dataclass_fields__}
-        fields["rgb"] = tuple(int(c) for c in fields["rgb"])
-        return cls(**fields)
+    def from_json(cls, d: dict, where: str = "car") -> "Car":
+        """Checked field by field (a ValueError names `where`): world files may be hand-edited."""
+        return typed(cls, d, where)
 
 
 @dataclass(frozen=True)
@@ -433,17 +434,6 @@ def scene_to_json(scene: Scene) -> dict:
     return asdict(scene)
 
 
-def scene_from_json(d: dict) -> Scene:
-    def road(r: dict) -> Road:
-        return Road(tuple(tuple(p) for p in r["points"]), r["width_m"], r["lanes"])
-
-    return Scene(
-        width_m=d["width_m"], height_m=d["height_m"],
-        roads=tuple(road(r) for r in d["roads"]),
-        lots=tuple(ParkingLot(tuple(lot["center"]), tuple(lot["size"]), lot["angle_deg"],
-                              tuple(Stall(**s) for s in lot["stalls"])) for lot in d["lots"]),
-        buildings=tuple(Building(tuple(tuple(p) for p in b["polygon"]), b["height_m"], b["roof"],
-                                 tuple(tuple(p) for p in b["hvac"])) for b in d["buildings"]),
-        trees=tuple(Tree(**t) for t in d["trees"]),
-        driveways=tuple(road(r) for r in d["driveways"]),
-    )
+def scene_from_json(d: dict, where: str = "scene") -> Scene:
+    """The layout `scene_to_json` wrote, checked field by field (a ValueError names `where`)."""
+    return typed(Scene, d, where)

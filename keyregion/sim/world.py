@@ -24,10 +24,12 @@ import cv2
 import numpy as np
 import rasterio
 from affine import Affine
+from rasterio.errors import RasterioIOError
 
 from ..errors import InputError
-from ..fileio import atomic_folder
+from ..fileio import atomic_folder, read_json
 from ..geo import LocalFrame, write_geotiff
+from ..text import typed
 from .render import Light, draw_cars, render_day, render_ground
 from .scene import Car, Scene, generate_scene, park_cars, scene_from_json, scene_to_json
 
@@ -49,6 +51,17 @@ class WorldConfig:
     occupancy: float = 0.62
     reference_occupancy: float = 0.55
     reference_kept: float = 0.1  # long-stay cars still in the same stall on the map day
+
+    def __post_init__(self) -> None:
+        if not 100.0 <= self.size_m <= 2000.0:
+            raise InputError(f"world size {self.size_m} m is out of range; use 100 to 2000 m")
+        if not 0.01 <= self.gsd_m <= self.map_gsd_m <= 2.0:
+            raise InputError("resolutions must satisfy 0.01 <= gsd <= map gsd <= 2.0 m per pixel")
+        if not (-85.0 <= self.lat <= 85.0 and -180.0 <= self.lon <= 180.0):
+            raise InputError(f"world centre lat {self.lat}, lon {self.lon} is off the map; use |lat| <= 85, "
+                             "|lon| <= 180")
+        if not all(0.0 <= v <= 1.0 for v in (self.occupancy, self.reference_occupancy, self.reference_kept)):
+            raise InputError("occupancy, reference_occupancy and reference_kept are shares in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -73,8 +86,13 @@ class World:
         """The flight-day orthophoto without cars (RGB uint8)."""
         if self.root is None:
             raise ValueError("world has not been written yet")
-        with rasterio.open(self.root / "ground.tif") as src:
-            return np.ascontiguousarray(np.moveaxis(src.read([1, 2, 3]), 0, -1))
+        path = self.root / "ground.tif"
+        try:
+            with rasterio.open(path) as src:
+                return np.ascontiguousarray(np.moveaxis(src.read([1, 2, 3]), 0, -1))
+        except (RasterioIOError, IndexError) as exc:
+            raise InputError(f"{path}: cannot read the world's orthophoto ({str(exc).splitlines()[0]}); "
+                             "regenerate the world with kr-sim world") from None
 
     def cars_to_json(self, cars: tuple[Car, ...] | list[Car]) -> list[dict]:
         lat, lon = self.frame.to_latlon(np.array([c.e for c in cars]), np.array([c.n for c in cars]))
@@ -84,10 +102,6 @@ class World:
 
 def make_world(config: WorldConfig) -> World:
     """Lay out the scene, park the flight-day cars, and park another day's cars for the map."""
-    if not (100.0 <= config.size_m <= 2000.0):
-        raise InputError(f"world size {config.size_m} m is out of range; use 100 to 2000 m")
-    if not (0.01 <= config.gsd_m <= config.map_gsd_m <= 2.0):
-        raise InputError("resolutions must satisfy 0.01 <= gsd <= map gsd <= 2.0 m per pixel")
     rng = np.random.default_rng(config.seed)
     scene = generate_scene(rng, config.size_m, config.size_m)
     cars = park_cars(np.random.default_rng([config.seed, 1]), scene.lots, config.occupancy)
@@ -156,23 +170,40 @@ def world_to_json(world: World) -> dict:
 
 
 def load_world(root: str | Path) -> World:
-    """Open a world folder written by `write_world`, with a clear error for anything else."""
+    """Open a world folder written by `write_world`, with a clear error for anything else
+    (world.json is parsed as untrusted data and checked field by field)."""
     root = Path(root)
     path = root / "world.json"
     if not path.is_file():
         raise InputError(f"{root}: not a world folder (no world.json); create one with `kr-sim world {root}`")
+    doc = read_json(path)
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise InputError(f"{path}: not a keyregion world file (format "
+                         f"{doc.get('format') if isinstance(doc, dict) else None!r})")
+    if doc.get("version") != VERSION:
+        raise InputError(f"{path}: world version {doc.get('version')} is not supported (expected {VERSION})")
     try:
-        doc = json.loads(path.read_text())
-        if doc.get("format") != FORMAT:
-            raise InputError(f"{path}: not a keyregion world file (format {doc.get('format')!r})")
-        if doc.get("version") != VERSION:
-            raise InputError(f"{path}: world version {doc.get('version')} is not supported (expected {VERSION})")
-        config = WorldConfig(**doc["config"])
-        return World(
-            config, scene_from_json(doc["scene"]),
-            tuple(Car.from_json(c) for c in doc["cars"]),
-            tuple(Car.from_json(c) for c in doc["reference_cars"]),
-            Light.from_json(doc["light"]), Light.from_json(doc["reference_light"]), root,
+        world = World(
+            typed(WorldConfig, doc["config"], "config"), scene_from_json(doc["scene"]),
+            _cars(doc, "cars"), _cars(doc, "reference_cars"),
+            Light.from_json(doc["light"]), Light.from_json(doc["reference_light"], "reference_light"), root,
         )
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: damaged world file ({type(exc).__name__}: {exc}); regenerate it with kr-sim world") from None
+    except KeyError as exc:
+        raise InputError(f"{path}: damaged world file (no {exc}); regenerate it with kr-sim world") from None
+    except ValueError as exc:  # InputError from WorldConfig's ranges too
+        raise InputError(f"{path}: damaged world file ({exc}); regenerate it with kr-sim world") from None
+    for name in ("ground.tif", "preview.png"):
+        if not (root / name).is_file():
+            raise InputError(f"{root / name}: missing from the world folder; regenerate it with kr-sim world")
+    return world
+
+
+def _cars(doc: dict, key: str) -> tuple[Car, ...]:
+    """The cars under `key`, each checked, with the lat/lon the file gives readers (kr-eval scores
+    identities by them) finite and on the globe, though the simulator itself flies by e/n."""
+    cars = typed(tuple[Car, ...], doc[key], key)
+    for i, car in enumerate(doc[key]):
+        lat, lon = typed(float, car.get("lat"), f"{key}[{i}].lat"), typed(float, car.get("lon"), f"{key}[{i}].lon")
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            raise ValueError(f"{key}[{i}]: lat {lat}, lon {lon} is off the globe")
+    return cars
