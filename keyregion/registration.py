@@ -1,7 +1,7 @@
 """Frame → reference-map registration, the stage shared by kr-map and kr-locate.
 
 Coarse to fine, as in the VNS report (sections 4.2-4.3), behind one `Registrar` protocol:
-- `IndexRegistrar` (keypoint engines: SIFT, XFeat): the frame is resized to the map's ground
+- `IndexRegistrar` (keypoint engines: SIFT, XFeat, LightGlue): the frame is resized to the map's ground
   scale (features only match at compatible scales), then matched against every sector of the
   map's `MapIndex` at a cold start, or only against the window around a prior when tracking,
   so tracking cost does not grow with the map;
@@ -35,7 +35,7 @@ from .matchers import MATCHERS, PAIR_MATCHERS, Features, Matcher, PairMatcher, m
 from .robust import METHODS
 
 COLD_START_HELP = ("a dense matcher has no map index to search from no prior: pass --init LAT,LON (a rough "
-                   "start), or start the flight with an indexed engine (sift, xfeat) and hand over its fix")
+                   "start), or start the flight with an indexed engine (sift, xfeat, lightglue) and hand over its fix")
 
 
 # --------------------------------------------------------------------------------------------
@@ -221,7 +221,7 @@ class IndexRegistrar:
                 image, back = turn_image(resized, deg)
                 feats = self.matcher.extract_turned(image, turns)
                 uv = back(feats.keypoints) / np.array([fx, fy])
-                views.append(_View(Features(uv, feats.descriptors, feats.scores), scale, level))
+                views.append(_View(Features(uv, feats.descriptors, feats.scores, feats.turns + deg), scale, level))
         return views
 
     # -- map side -----------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-ENGINES = ("sift", "xfeat")
+ENGINES = ("sift", "xfeat", "lightglue")
 LOCK_M = 10.0  # a cold-start fix within this of the truth is a lock; a farther one is a wrong lock
 FLIGHT = "fp2_300ft"  # Flight Path #2 at 300 ft, 1280x720
 
@@ -140,7 +140,7 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
         lines += [_row(f"{engine}, {name}", run) for name, run in runs.items()]
         other, index = maps["other-day"], indexes["other-day"]
         if quick and engine != "sift":
-            continue  # XFeat's cold start alone takes minutes a frame: measured without --quick
+            continue  # a learned engine's cold start alone takes minutes a frame: measured without --quick
         if not quick:
             clahe = not MATCHERS[engine].default_preprocess.clahe
             flipped = index_for(other, engine, work / f"{engine}_other-day_clahe_{'on' if clahe else 'off'}.npz",
@@ -154,8 +154,8 @@ def keypoint_section(work: Path, quick: bool, setup: Path | None = None) -> list
                          f"{runs['other-day'].register_s:.3f} s | {big.width}×{big.height} | {large.register_s:.3f} s | "
                          f"{large.lock_rate:.3f} |")
     lines += ["", f"Cold start: frames spread over the flight, each registered alone by `Registrar.register(frame)` "
-              "with no position, heading or scale (every sector of the other-day map, scales 1, 0.5, 0.25; XFeat "
-              f"also at 4 quarter turns). A lock is a camera fix within {LOCK_M:.0f} m of the truth.", "",
+              "with no position, heading or scale (every sector of the other-day map, scales 1, 0.5, 0.25; XFeat and "
+              f"LightGlue also at 4 quarter turns). A lock is a camera fix within {LOCK_M:.0f} m of the truth.", "",
               "| engine | frames | lock rate | wrong locks | s per frame |", "|---|---|---|---|---|", *cold_rows,
               "", "Fine tracking cost against map area: the same frames tracked on the other-day map and on a map of "
               "4× its area (it and three mirrored copies: the flown area unchanged).", "",

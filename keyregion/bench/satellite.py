@@ -22,7 +22,10 @@ from affine import Affine
 
 SCALES = (1.41, 1.0, 0.71, 0.5)  # satellite px per UAV px, unknown: swept in sqrt(2) steps
 ENGINES = {"SIFT, CLAHE": ("sift", {"clahe": True}), "SIFT, raw": ("sift", {"clahe": False}),
-           "XFeat, raw": ("xfeat", {"clahe": False}), "XFeat, CLAHE": ("xfeat", {"clahe": True})}
+           "XFeat, raw": ("xfeat", {"clahe": False}), "XFeat, CLAHE": ("xfeat", {"clahe": True}),
+           "LightGlue ALIKED-rot, raw, half size": ("lightglue", {}),
+           "LightGlue ALIKED-rot, raw, full size": ("lightglue", {"resize": 1.0}),
+           "LighterGlue XFeat, raw": ("lightglue", {"features": "xfeat", "resize": 1.0})}
 
 
 @dataclass(frozen=True)

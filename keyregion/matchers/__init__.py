@@ -1,6 +1,6 @@
 """Matching engines behind one interface, picked by name (hloc-style plug-in folder).
 
-`MATCHERS` hold keypoint engines, whose map features are indexed once (kr-index);
+`MATCHERS` hold keypoint engines (SIFT, XFeat, LightGlue), whose map features are indexed once (kr-index);
 `PAIR_MATCHERS` hold detector-free ones (LoFTR), which match a frame against a map window.
 """
 
@@ -8,11 +8,12 @@ from __future__ import annotations
 
 from ..errors import InputError
 from .base import Engine, Features, Matcher, PairMatcher, Preprocess, radius_nms, turn_image
+from .lightglue import LightGlueConfig, LightGlueMatcher
 from .loftr import LoFTRConfig, LoFTRMatcher
 from .sift import SiftConfig, SiftMatcher
 from .xfeat import XFeatConfig, XFeatMatcher
 
-MATCHERS: dict[str, type[Matcher]] = {"sift": SiftMatcher, "xfeat": XFeatMatcher}
+MATCHERS: dict[str, type[Matcher]] = {"sift": SiftMatcher, "xfeat": XFeatMatcher, "lightglue": LightGlueMatcher}
 PAIR_MATCHERS: dict[str, type[PairMatcher]] = {"loftr": LoFTRMatcher}
 ENGINES: dict[str, type[Engine]] = {**MATCHERS, **PAIR_MATCHERS}
 
@@ -26,6 +27,6 @@ def make_matcher(name: str, **options: object) -> Engine:
     return cls.from_options(**options)
 
 
-__all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LoFTRConfig", "LoFTRMatcher", "Matcher",
-           "PairMatcher", "Preprocess", "SiftConfig", "SiftMatcher", "XFeatConfig", "XFeatMatcher", "make_matcher",
-           "radius_nms", "turn_image"]
+__all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LightGlueConfig", "LightGlueMatcher",
+           "LoFTRConfig", "LoFTRMatcher", "Matcher", "PairMatcher", "Preprocess", "SiftConfig", "SiftMatcher",
+           "XFeatConfig", "XFeatMatcher", "make_matcher", "radius_nms", "turn_image"]

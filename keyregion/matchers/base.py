@@ -28,11 +28,15 @@ _TURN_MARGIN_PX = 8.0
 @dataclass(frozen=True)
 class Features:
     """Keypoints (N, 2) float32 in image pixels (pixel (0, 0) centred at (0.5, 0.5)),
-    descriptors (N, D) and optional detector scores (N,), higher is stronger."""
+    descriptors (N, D), optional detector scores (N,), higher is stronger, and the clockwise
+    turn in degrees (N,) of the image each feature was described in (`extract_turned`; 0: the
+    image as it is). A matcher that reads where keypoints lie to each other (LightGlue) needs
+    the turn to see them as their descriptors did."""
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     scores: np.ndarray | None = None
+    turns: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         kp = np.asarray(self.keypoints, dtype=np.float32).reshape(-1, 2)
@@ -45,6 +49,10 @@ class Features:
             if len(scores) != len(kp):
                 raise ValueError(f"scores must have {len(kp)} entries, got {len(scores)}")
             object.__setattr__(self, "scores", scores)
+        turns = np.zeros(len(kp), np.int16) if self.turns is None else np.asarray(self.turns).astype(np.int16) % 360
+        if turns.shape != (len(kp),):
+            raise ValueError(f"turns must have {len(kp)} entries, got {turns.shape}")
+        object.__setattr__(self, "turns", turns)
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -52,7 +60,7 @@ class Features:
     def subset(self, index: np.ndarray) -> Features:
         """The features at `index` (integer indices or a boolean mask)."""
         scores = None if self.scores is None else self.scores[index]
-        return Features(self.keypoints[index], self.descriptors[index], scores)
+        return Features(self.keypoints[index], self.descriptors[index], scores, self.turns[index])
 
     @classmethod
     def empty(cls, dim: int, dtype: np.dtype = np.float32) -> Features:
@@ -77,6 +85,16 @@ class Preprocess:
             tiles = (self.clahe_tiles, self.clahe_tiles)
             gray = cv2.createCLAHE(clipLimit=self.clahe_clip, tileGridSize=tiles).apply(gray)
         return gray
+
+    def for_network(self, image: np.ndarray) -> np.ndarray:
+        """A learned engine's input: the RGB or grey uint8 image as it is (the networks see colour),
+        or CLAHE'd grey with `clahe`; a one-channel image comes back 2-D."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+            raise InputError(f"expected a uint8 grey or RGB image, got {image.dtype} {image.shape}")
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[:, :, 0]
+        return self(image) if self.clahe else image
 
 
 def radius_nms(keypoints: np.ndarray, scores: np.ndarray, radius: float) -> np.ndarray:
@@ -215,10 +233,11 @@ class Matcher(Engine):
                 e = _TURN_MARGIN_PX
                 inside = (uv[:, 0] >= e) & (uv[:, 0] <= w - e) & (uv[:, 1] >= e) & (uv[:, 1] <= h - e)
             parts.append(Features(uv[inside], feats.descriptors[inside],
-                                  None if feats.scores is None else feats.scores[inside]))
+                                  None if feats.scores is None else feats.scores[inside],
+                                  np.full(int(inside.sum()), deg)))
         scores = None if any(p.scores is None for p in parts) else np.concatenate([p.scores for p in parts])
         feats = Features(np.concatenate([p.keypoints for p in parts]), np.concatenate([p.descriptors for p in parts]),
-                         scores)
+                         scores, np.concatenate([p.turns for p in parts]))
         return feats if scores is None else feats.subset(np.argsort(-scores, kind="stable"))
 
     def fingerprint(self) -> dict:

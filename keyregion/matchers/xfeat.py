@@ -196,13 +196,7 @@ class XFeatMatcher(Matcher):
         """Features of a grey or RGB uint8 image as it is, strongest first: at most
         `max_features` (a map tile), else `top_k` (a frame; describe it at `frame_rotations_deg`
         with `extract_turned`)."""
-        image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
-            raise InputError(f"expected a uint8 grey or RGB image, got {image.dtype} {image.shape}")
-        if image.ndim == 3 and image.shape[2] == 1:
-            image = image[:, :, 0]
-        if self.preprocess.clahe:
-            image = self.preprocess(image)
+        image = self.preprocess.for_network(image)
         cap = self.config.top_k if max_features is None else int(max_features)
         if cap <= 0 or min(image.shape[:2]) < 2:
             return Features.empty(DESCRIPTOR_DIM)
