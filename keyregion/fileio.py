@@ -6,7 +6,8 @@ pickle, a cut copy, a document nested 100 000 deep: one line naming the file), a
 reader, whose line numbers let every table's errors name the file and line.
 
 How, on POSIX: the members of an output set are written into a staging folder beside them,
-`.NAME.kr-tmp-XXXXXXXX` (NAME: the first member's name), which the writing process holds locked
+`.NAME.kr-tmp-RANDOM` (NAME: the first member's name, RANDOM: the temp folder's own suffix),
+which the writing process holds locked
 (flock) for as long as it lives. When all are written they are flushed to disk, a commit record
 naming them is written into the staging folder (the commit point), and each is renamed over its
 target, the first member last; then the staging folder goes. POSIX renames one file atomically,

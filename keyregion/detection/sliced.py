@@ -15,6 +15,9 @@ from sahi.predict import get_sliced_prediction
 
 from ..errors import InputError
 
+Window = tuple[int, int, int, int]
+"""x0, y0, x1, y1 in a frame's pixels: the part of it to detect in."""
+
 POSTPROCESS_TYPES = ("GREEDYNMM", "NMM", "NMS", "LSNMS")
 MATCH_METRICS = ("IOS", "IOU")
 
@@ -89,7 +92,7 @@ def detect(model: DetectionModel, image_rgb: np.ndarray, config: SliceConfig = S
     return sorted(detections, key=lambda d: -d.score)
 
 
-def detect_in_window(model: DetectionModel, image_rgb: np.ndarray, window: tuple[int, int, int, int],
+def detect_in_window(model: DetectionModel, image_rgb: np.ndarray, window: Window,
                      config: SliceConfig = SliceConfig()) -> list[Detection]:
     """Sliced inference on a window of the frame, boxes in the frame's pixels; a box touching a
     window edge inside the frame is dropped (its car is cut, and its centre with it)."""

@@ -16,11 +16,7 @@ from sahi.models.base import DetectionModel
 from ..errors import InputError
 from .backends import make_detection_model
 from .files import read_detections
-from .sliced import Detection, SliceConfig, detect, detect_in_window
-
-
-Window = tuple[int, int, int, int]
-"""x0, y0, x1, y1 in a frame's pixels: the part of it to detect in."""
+from .sliced import Detection, SliceConfig, Window, detect, detect_in_window
 
 
 class ModelDetections:

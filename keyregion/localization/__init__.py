@@ -18,7 +18,7 @@ from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer
 from .loop import INIT_SIGMA_M, FrameResult, locate_flight, stage_seconds
 from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offsets, solve_ground_pose, tilted_pose
 
-__all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix", "FrameChain", "FrameResult",
-           "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer", "Match", "Prior", "build_localizer",
-           "choose_pose", "level_pose", "locate_flight", "localizer_modes", "predicted_ground", "rectified_offsets",
-           "solve_ground_pose", "stage_seconds", "tilted_pose"]
+__all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix", "FrameChain",
+           "FrameResult", "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer",
+           "Match", "Prior", "build_localizer", "choose_pose", "level_pose", "locate_flight", "localizer_modes",
+           "predicted_ground", "rectified_offsets", "solve_ground_pose", "stage_seconds", "tilted_pose"]

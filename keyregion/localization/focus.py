@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics, Pose, ground_to_image
+from ..detection.sliced import Window
 from ..flight import TelemetryRow
 from ..errors import InputError
 
@@ -77,12 +78,12 @@ def slice_grid(width: int, height: int, slice_size: int, overlap: float) -> tupl
 
 
 def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, overlap: float,
-                     min_identities: int, margin_px: float) -> tuple[int, int, int, int] | None:
+                     min_identities: int, margin_px: float) -> Window | None:
     """The cheapest block of whole SAHI slices (x0, y0, x1, y1) holding `min_identities` of the
     predicted pixels `uv` at least `margin_px` inside it; None: only the whole frame does.
     Cost is the block's slice count; among equals, the one holding most, then the most central."""
     xs, ys = slice_grid(width, height, slice_size, overlap)
-    best: tuple[tuple[float, ...], tuple[int, int, int, int]] | None = None
+    best: tuple[tuple[float, ...], Window] | None = None
     for i0 in range(len(xs)):
         for i1 in range(i0, len(xs)):
             for j0 in range(len(ys)):
@@ -101,7 +102,7 @@ def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, o
     return None if best is None else best[1]
 
 
-def _inside(uv: np.ndarray, box: tuple[int, int, int, int], margin: float, width: int, height: int) -> int:
+def _inside(uv: np.ndarray, box: Window, margin: float, width: int, height: int) -> int:
     """Points inside `box`, `margin` from its edges, except edges that are the frame's own."""
     x0, y0, x1, y1 = box
     lo = np.array([x0 + margin if x0 > 0 else 0.0, y0 + margin if y0 > 0 else 0.0])

@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from ..camera import Intrinsics
-from ..detection.sliced import Detection, SliceConfig
+from ..detection.sliced import Detection, SliceConfig, Window
 from ..dictionary import IdentityDictionary
 from ..encoders import OmniModeler
 from ..errors import InputError
@@ -56,7 +56,7 @@ class Localizer(Protocol):
     needs_prior: bool
     warnings: list[str]
 
-    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None: ...
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> Window | None: ...
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix: ...
@@ -99,7 +99,7 @@ class KeyRegionLocalizer:
     def warnings(self) -> list[str]:
         return self.index.warnings
 
-    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None:
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> Window | None:
         """The block of slices where the prior puts enough identities (`focus.detection_window`);
         None without a good prior with a heading and the barometer, or when frames are chained
         (a chain carries every car of the frames before)."""
@@ -272,7 +272,7 @@ class FallbackLocalizer:
     def warnings(self) -> list[str]:
         return [*self.primary.warnings, *self.fallback.warnings]
 
-    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> tuple[int, int, int, int] | None:
+    def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> Window | None:
         return self.primary.focus(row, prior, slicing)   # the fallback does not use detections
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
