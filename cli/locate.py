@@ -129,7 +129,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
                 pacer.wait(result.point.time_s)
             if bridge:
                 bridge.update(result.point)
-            results.append(result)
+            results.append(dataclasses.replace(result, image=None))   # a flight's frames do not fit in memory
     seconds = time.perf_counter() - start
     points = [r.point for r in results]
     if truth is not None:

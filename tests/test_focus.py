@@ -126,7 +126,7 @@ class CountingDetections:
 
 def test_a_window_without_a_fix_is_followed_by_the_whole_frame():
     localizer, detections = WindowLocalizer(), CountingDetections()
-    fix, seconds = _locate(localizer, detections, "000000.jpg", np.zeros((720, 1280, 3), np.uint8),
+    fix, dets, seconds = _locate(localizer, detections, "000000.jpg", np.zeros((720, 1280, 3), np.uint8),
                            TelemetryRow(0, 0.0, alt_m=90.0), Prior((0.0, 0.0), 1.0, 0.0))
-    assert fix.ok and detections.windows == [(0, 0, 512, 512), None] and localizer.seen == [1, 2]
+    assert fix.ok and detections.windows == [(0, 0, 512, 512), None] and localizer.seen == [1, 2] and len(dets) == 2
     assert seconds["encode"] == pytest.approx(0.5)      # both passes are counted

@@ -6,7 +6,7 @@
 - `chain.py`       `FrameChain`: the matches of consecutive frames behind one pose
 - `localizers.py`  the `Localizer` protocol and its `Prior`; key-region, keypoint, fallback
 - `factory.py`     `build_localizer(mode, ...)`: a localizer from what the user gave
-- `loop.py`        `locate_flight`: frames → fixes → Kalman filter → track points
+- `loop.py`        `locate_flight` / `locate_frames`: frames → fixes → Kalman filter → track points
 """
 
 from .chain import FrameChain
@@ -15,10 +15,10 @@ from .focus import FocusConfig
 from .factory import KEY_REGION, build_localizer, localizer_modes
 from .identities import IdentityIndex, Match
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer, Prior
-from .loop import INIT_SIGMA_M, FrameResult, locate_flight, stage_seconds
+from .loop import INIT_SIGMA_M, FrameResult, locate_flight, locate_frames, stage_seconds
 from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offsets, solve_ground_pose, tilted_pose
 
 __all__ = ["INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix", "FrameChain",
            "FrameResult", "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig", "Localizer",
-           "Match", "Prior", "build_localizer", "choose_pose", "level_pose", "locate_flight", "localizer_modes",
-           "predicted_ground", "rectified_offsets", "solve_ground_pose", "stage_seconds", "tilted_pose"]
+           "Match", "Prior", "build_localizer", "choose_pose", "level_pose", "locate_flight", "locate_frames",
+           "localizer_modes", "predicted_ground", "rectified_offsets", "solve_ground_pose", "stage_seconds", "tilted_pose"]

@@ -34,11 +34,15 @@ Detections = Callable[..., list[Detection]]
 
 @dataclass(frozen=True)
 class FrameResult:
-    """What one frame produced: the raw fix, the filtered track point, and each stage's seconds."""
+    """What one frame produced: the raw fix, the filtered track point, each stage's seconds, the
+    detections the fix was made from, and the frame itself (for a consumer that draws it: drop
+    it before keeping results, a flight's frames do not fit in memory)."""
 
     fix: Fix
     point: TrackPoint
     seconds: dict[str, float] = field(default_factory=dict)
+    detections: tuple[Detection, ...] = ()
+    image: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 def locate_flight(flight: Flight, localizer: Localizer, detections: Detections | None = None,
@@ -48,16 +52,25 @@ def locate_flight(flight: Flight, localizer: Localizer, detections: Detections |
 
     `init_latlon`, a rough start position the user gives, is the prior until the first lock;
     a localizer that `needs_prior` is refused without one (before any frame is read)."""
+    return locate_frames(_read_ahead(flight, flight.telemetry), localizer, detections, filter_config, init_latlon,
+                         progress, total=len(flight.telemetry))
+
+
+def locate_frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Localizer,
+                  detections: Detections | None = None, filter_config: FilterConfig | None = None,
+                  init_latlon: tuple[float, float] | None = None, progress: bool = True,
+                  total: int | None = None) -> Iterator[FrameResult]:
+    """`locate_flight` over any source of (telemetry row, frame) pairs in time order: a flight
+    folder read ahead, or a live stream (`total` None: the progress bar counts up)."""
     if localizer.needs_prior and init_latlon is None:
         raise InputError(COLD_START_HELP)
     init = None if init_latlon is None else Prior(tuple(map(float, localizer.frame.to_enu(*init_latlon))), INIT_SIGMA_M)
-    return _frames(flight, localizer, detections, TrackFilter(filter_config), init, progress)
+    return _frames(frames, localizer, detections, TrackFilter(filter_config), init, progress, total)
 
 
-def _frames(flight: Flight, localizer: Localizer, detections: Detections | None, track: TrackFilter,
-            init: Prior | None, progress: bool) -> Iterator[FrameResult]:
-    bar = progress_bar(_read_ahead(flight, flight.telemetry), desc="kr-locate", unit="frame",
-                       total=len(flight.telemetry), disable=not progress)
+def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Localizer, detections: Detections | None,
+            track: TrackFilter, init: Prior | None, progress: bool, total: int | None) -> Iterator[FrameResult]:
+    bar = progress_bar(frames, desc="kr-locate", unit="frame", total=total, disable=not progress)
     locked, status, heading = 0, "nofix", None
     for row, image in bar:
         near = track.predict(row.time_s) if status in ("lock", "coast") else None
@@ -65,7 +78,7 @@ def _frames(flight: Flight, localizer: Localizer, detections: Detections | None,
             prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
         else:
             prior = init if locked == 0 else None
-        fix, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
+        fix, dets, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
         start = time.perf_counter()
         measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
         state = track.step(row.time_s, measurement)
@@ -75,7 +88,7 @@ def _frames(flight: Flight, localizer: Localizer, detections: Detections | None,
         status, heading = point.status, point.heading_deg
         locked += status == "lock"
         bar.set_postfix(locked=locked)
-        yield FrameResult(fix, point, seconds)
+        yield FrameResult(fix, point, seconds, tuple(dets), image)
 
 
 def _read_ahead(flight: Flight, rows: Iterable[TelemetryRow]) -> Iterator[tuple[TelemetryRow, np.ndarray]]:
@@ -93,29 +106,29 @@ def _read_ahead(flight: Flight, rows: Iterable[TelemetryRow]) -> Iterator[tuple[
 
 
 def _locate(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row, prior: Prior | None
-            ) -> tuple[Fix, dict[str, float]]:
+            ) -> tuple[Fix, list[Detection], dict[str, float]]:
     """One frame's fix: detections in the localizer's focus window first, where it has one;
     a window that gives no fix is followed by the whole frame (re-acquisition, one more pass)."""
     slicing = getattr(detections, "slicing", None)
     window = localizer.focus(row, prior, slicing) if slicing is not None else None
     seconds: dict[str, float] = {}
-    fix = _attempt(localizer, detections, name, image, row, prior, window, seconds)
+    fix, dets = _attempt(localizer, detections, name, image, row, prior, window, seconds)
     if window is not None and not fix.ok:
         again: dict[str, float] = {}
-        fix = _attempt(localizer, detections, name, image, row, prior, None, again)
+        fix, dets = _attempt(localizer, detections, name, image, row, prior, None, again)
         seconds = {**seconds, **{k: seconds.get(k, 0.0) + v for k, v in again.items()}}
-    return fix, seconds
+    return fix, dets, seconds
 
 
 def _attempt(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row,
-             prior: Prior | None, window, seconds: dict[str, float]) -> Fix:
+             prior: Prior | None, window, seconds: dict[str, float]) -> tuple[Fix, list[Detection]]:
     start = time.perf_counter()
     if detections is None:
         dets = []
     else:
         dets = detections(name, image) if window is None else detections(name, image, window)
     seconds["detect"] = time.perf_counter() - start
-    return localizer.locate(image, dets, row, prior, seconds)
+    return localizer.locate(image, dets, row, prior, seconds), dets
 
 
 def stage_seconds(results: Sequence[FrameResult]) -> dict[str, float]:
