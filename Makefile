@@ -21,7 +21,7 @@ demo: $(BIN)/.installed
 	    -o $(DEMO)/dictionary.json --overwrite
 	for ft in 300 200; do \
 	    $(BIN)/kr-locate $(DEMO)/fp2_$${ft}ft --dictionary $(DEMO)/dictionary.json --map $(DEMO)/world/map.tif \
-	        --truth $(DEMO)/fp2_$${ft}ft/truth.csv -o $(DEMO)/track_$${ft}ft.csv --overwrite || exit 1; \
+	        --index $(DEMO)/map_index.npz --truth $(DEMO)/fp2_$${ft}ft/truth.csv -o $(DEMO)/track_$${ft}ft.csv --overwrite || exit 1; \
 	done
 	$(BIN)/python examples/error_table.py $(DEMO)/track_300ft.csv $(DEMO)/track_200ft.csv
 

@@ -220,14 +220,14 @@ def pipeline_section(work: Path) -> list[str]:
     lines += ["Table 1 (the paper's: IoU threshold → identities, detections per identity):", "",
               *table1(_mapped(work), Steps()).markdown(machine(), heading=False)]
     lines += ["", "## Localization: `kr-locate` key-region mode on Flight Path #2", "",
-              "Command: `kr-locate fp2_<H>ft --dictionary fp1.json --truth fp2_<H>ft/truth.csv` (defaults). Error is "
+              "Command: `kr-locate fp2_<H>ft --dictionary fp1.json --mode key-region --truth fp2_<H>ft/truth.csv`. Error is "
               "the ground distance from the filtered track to the true camera position, over frames with a position.", "",
               "| flight | frames | lock rate | mean error | median | RMSE | max | frames/s | per frame: detect / encode / match / pose |",
               "|---|---|---|---|---|---|---|---|---|"]
     for name in ("fp2_300ft", "fp2_200ft"):
         out = work / f"{name}.csv"
         t = kr("kr-locate", str(setup / name), "--dictionary", str(dictionary), "--map", str(ref_map), "-o", str(out),
-               "--truth", str(setup / name / "truth.csv"))
+               "--truth", str(setup / name / "truth.csv"), "--mode", "key-region")
         st = t["stage_seconds"]
         lines.append(f"| {name[4:7]} ft | {t['frames']} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | "
                      f"{t['median_error_m']:.2f} m | {t['rmse_m']:.2f} m | {t['max_error_m']:.2f} m | {t['fps']:.2f} | "
@@ -433,6 +433,29 @@ def real_flights_section(work: Path) -> list[str]:
     else:
         lines += [f"(`{brighton}` not found on this machine: this part was not regenerated.)", ""]
     return lines
+
+
+def real_keypoints_section(work: Path) -> list[str]:
+    """ilkeston: each line localized by keypoints against a kr-mosaic of the others, per engine (kr-eval real)."""
+    from keyregion.bench.crossline import ilkeston_keypoints
+
+    data = default_data() / "ilkeston"
+    if not data.is_dir():
+        return ["## Real flight: ilkeston, keypoint localization against a mosaic of its other lines", "",
+                f"(`{data}` not found on this machine: this section was not regenerated.)", ""]
+    tables = ilkeston_keypoints(data, work / "ilkeston-keypoints")
+    made = work / "ilkeston-keypoints"
+    mosaic = cv2.imread(str(made / "map234_loc1_mosaic.png"))
+    scale = 700 / mosaic.shape[1]
+    save_png(IMG / "crossline_ilkeston_mosaic234.png", cv2.cvtColor(cv2.resize(mosaic, None, fx=scale, fy=scale,
+                                                                  interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
+    for line, split in ((1, "map234_loc1"), (4, "map123_loc4")):
+        shutil.copy(made / f"{split}_xfeat_track.png", IMG / f"crossline_ilkeston_line{line}_xfeat.png")
+    return [*(line for table in tables for line in table.markdown(machine())),
+            "", "The mosaic of lines 2 + 3 + 4 (`kr-mosaic`), and line 1 and line 4 localized against theirs (XFeat):", "",
+            "| mosaic | line 1 | line 4 |", "|---|---|---|",
+            "| ![mosaic](img/crossline_ilkeston_mosaic234.png) | ![line 1](img/crossline_ilkeston_line1_xfeat.png) | "
+            "![line 4](img/crossline_ilkeston_line4_xfeat.png) |", ""]
 
 
 def keypoints_section(work: Path) -> list[str]:
@@ -641,11 +664,54 @@ def endurance_section(work: Path) -> list[str]:
             "", "![endurance memory](img/endurance_memory.png)", ""]
 
 
+WITHHELD_S = (20.0, 10.0)
+"""Every fix withheld from 20 s for 10 s (#16's target: the error grows by at most 2 m)."""
+
+
+def fusion_section(work: Path) -> list[str]:
+    """`--mode fused` beside key-region alone and key-region + keypoint fallback, and odometry through a withheld stretch."""
+    from keyregion.bench.fusion import withheld_run
+
+    setup, dictionary, index = paper_setup(work), fp1_dictionary(work), work / "map_index.npz"
+    ref_map = setup / "world" / "map.tif"
+    modes = {"key-region alone": ("--mode", "key-region"), "key-region + `--fallback sift`":
+             ("--mode", "key-region", "--fallback", "sift"), "fused (the default with a dictionary and a map)": (),
+             "fused, `--level-from-overlaps`": ("--level-from-overlaps",)}
+    lines = ["## Fusion: cars, keypoints and visual odometry in one filter (`--mode fused`)", "",
+             "Command: `kr-locate fp2_<H>ft --dictionary fp1.json --map world/map.tif [--mode …] --truth …`. "
+             "`fused` = key-region fixes, SIFT fixes against the (other-day) map where too few cars are in view, and "
+             "frame-to-frame odometry (ORB on a half-size frame, IMU-rectified, barometer-scaled) as a displacement "
+             "measurement. A wrong lock is a locked frame more than 10 m off.", "",
+             "| flight | mode | lock rate | mean error | median | max | wrong locks | frames/s | odometry per frame |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name in ("fp2_300ft", "fp2_200ft"):
+        for label, options in modes.items():
+            t = kr("kr-locate", str(setup / name), "--dictionary", str(dictionary), "--map", str(ref_map), "--index",
+                   str(index), "-o", str(work / f"{name}_fusion.csv"), "--truth", str(setup / name / "truth.csv"),
+                   "--overwrite", *options)
+            odometry = t["stage_seconds"].get("odometry")
+            lines.append(f"| {name[4:7]} ft | {label} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | "
+                         f"{t['median_error_m']:.2f} m | {t['max_error_m']:.2f} m | {t['wrong_locks']} | {t['fps']:.2f} | "
+                         + (f"{odometry * 1000:.0f} ms |" if odometry is not None else "– |"))
+    start, seconds = WITHHELD_S
+    lines += ["", f"Every fix withheld from {start:.0f} s to {start + seconds:.0f} s (key-region and keypoints: the "
+              "frames are still read and matched frame to frame; `keyregion/bench/fusion.py`). Error at the last fix "
+              "before the gap, the worst inside it, and how many of its frames kept a position:", "",
+              "| flight | coasting on | error before | worst in the gap | growth | frames with a position |",
+              "|---|---|---|---|---|---|"]
+    for name in ("fp2_300ft", "fp2_200ft"):
+        for odometry in (False, True):
+            _, gap = withheld_run(setup / name, dictionary, ref_map, index, start, seconds, odometry)
+            lines.append(f"| {name[4:7]} ft | {'odometry' if odometry else 'constant velocity'} | {gap.before_m:.2f} m | "
+                         f"{gap.worst_m:.2f} m | {gap.growth_m:+.2f} m | {gap.positioned}/{gap.frames} |")
+    return lines + [""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
-            "endurance": endurance_section}
+            "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section}
 
 
 def main(target: str, only: list[str]) -> None:

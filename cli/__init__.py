@@ -58,6 +58,7 @@ kr_index = _console_script("index")
 kr_eval = _console_script("eval")
 kr_import = _console_script("import_")
 kr_data = _console_script("data")
+kr_mosaic = _console_script("mosaic")
 
 
 def _run_as_main() -> str | None:

@@ -1,4 +1,5 @@
-"""`kr-dict`: look into, check, merge and convert identity dictionaries (the JSON files kr-map writes)."""
+"""`kr-dict`: look into, check, merge, convert and tile identity dictionaries (the JSON files kr-map writes,
+or folders of tiles: DICT is either)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
 from keyregion.plots import draw_identities
 from keyregion.text import printable
+from keyregion.tiles import CELL_M, TiledDictionary, check_tiles, load_dictionary, merge_into_tiles, whole, write_tiles
 
 from ._common import entry_point, json_option, overwrite_option, report
 
@@ -30,10 +32,11 @@ def kr_dict() -> None:
               help="Reference map to draw them over (GeoTIFF, or an image with its anchor JSON).")
 @json_option
 def info(path, png, map_path, as_json) -> None:
-    """What DICT holds: identities, detections, encoder, area, size on disk."""
+    """What DICT holds: identities, detections, encoder, area, size on disk (a tile folder: all its tiles)."""
     if map_path is not None and png is None:
         raise InputError("--map is the background of the picture: give --png OUT.png too")
-    dictionary = IdentityDictionary.load(path)
+    loaded = load_dictionary(path)
+    dictionary = whole(loaded)
     s = dictionary.summary()
     text = {k: printable(v) for k, v in s.items() if isinstance(v, str)}  # the file's strings: no terminal escapes
     merged = f" + {s['flights'] - 1} merged" if s["flights"] > 1 else ""
@@ -49,6 +52,10 @@ def info(path, png, map_path, as_json) -> None:
         lines.append(f"area {s['area_m2']:.0f} m² ({s['extent_m'][0]:.0f} m east × {s['extent_m'][1]:.0f} m north); "
                      f"{s['bytes']} bytes, {s['bytes_per_identity']} per identity, "
                      f"{s['bytes_per_detection']} per detection")
+    if isinstance(loaded, TiledDictionary):
+        s.update(tiles=len(loaded.tiles), cell_m=loaded.cell_m)
+        lines.append(f"{len(loaded.tiles)} tiles of {loaded.cell_m:g} m, at most "
+                     f"{max(t.identities for t in loaded.tiles.values())} identities in one")
     if png is not None:
         draw_identities(png, dictionary, ReferenceMap.open(map_path) if map_path is not None else None)
         s["png"] = str(png)
@@ -60,44 +67,65 @@ def info(path, png, map_path, as_json) -> None:
 @_dict_argument
 @json_option
 def validate(path, as_json) -> None:
-    """Check DICT against the format (schema and consistency): exit 0 if valid, else 2 and the first problem."""
+    """Check DICT against the format (schema and consistency; a tile folder: its manifest and every tile, one at a
+    time): exit 0 if valid, else 2 and the first problem."""
     try:
-        dictionary = IdentityDictionary.load(path)
+        dictionary = load_dictionary(path)
+        if isinstance(dictionary, TiledDictionary):
+            for _ in check_tiles(dictionary):
+                pass
+            s = dictionary.manifest()
+        else:
+            s = dictionary.summary()
     except DictionaryError as exc:
         if as_json:
             report({"valid": False, "path": str(path), "problem": str(exc)}, True)
         raise
-    s = dictionary.summary()
-    report({"valid": True, "path": str(path), "identities": s["identities"], "detections": s["detections"]},
-           as_json, [f"{printable(path)}: valid ({s['identities']} identities, {s['detections']} detections)"])
+    tiles = {"tiles": len(s["tiles"])} if "tiles" in s else {}
+    report({"valid": True, "path": str(path), "identities": s["identities"], "detections": s["detections"], **tiles},
+           as_json, [f"{printable(path)}: valid ({s['identities']} identities, {s['detections']} detections"
+                     + (f", {tiles['tiles']} tiles)" if tiles else ")")])
 
 
 @kr_dict.command()
 @click.argument("first", metavar="A", type=click.Path(path_type=Path))
 @click.argument("second", metavar="B", type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Merged dictionary to write.")
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+              help="Merged dictionary to write (a tile folder when A is one).")
 @click.option("--distance-m", default=1.5, show_default=True, type=float,
               help="Identities whose ground centres are mutual nearest neighbours within this become one.")
 @overwrite_option
 @json_option
 def merge(first, second, output, distance_m, overwrite, as_json) -> None:
-    """Join two mapping flights' dictionaries (made with the same encoder) over overlapping ground."""
-    a, b = IdentityDictionary.load(first), IdentityDictionary.load(second)
-    merged = merge_dictionaries(a, b, distance_m)
-    merged.save(output, overwrite=overwrite)
-    joined = len(a.identities) + len(b.identities) - len(merged.identities)
+    """Join two mapping flights' dictionaries (made with the same encoder) over overlapping ground. A tile folder
+    A is merged tile by tile: only the tiles B's identities come near are read and rewritten."""
+    a, b = load_dictionary(first), whole(load_dictionary(second))
+    tiled = {}
+    if isinstance(a, TiledDictionary):
+        folder, merged, touched = merge_into_tiles(a, b, output, distance_m, overwrite)
+        a_identities = sum(t.identities for t in a.tiles.values())
+        joined = sum(a.tiles[t].identities for t in touched) + len(b.identities) - len(merged.identities)
+        s = folder.manifest()
+        s["flights"] = len(folder.sources)
+        tiled = {"tiles": len(folder.tiles), "retiled": len(touched), "cell_m": folder.cell_m}
+    else:
+        merged = merge_dictionaries(a, b, distance_m)
+        merged.save(output, overwrite=overwrite)
+        a_identities = len(a.identities)
+        joined = a_identities + len(b.identities) - len(merged.identities)
+        s = merged.summary()
     warnings = []
     if a.detector != b.detector:
         warnings.append(f"{second} was detected with other settings; the merged dictionary records {first}'s")
     if a.association.get("iou_threshold") != b.association.get("iou_threshold"):
         warnings.append(f"{second} was associated at IoU {b.association.get('iou_threshold')}, {first} at "
                         f"{a.association.get('iou_threshold')}")
-    s = merged.summary()
     summary = {"identities": s["identities"], "detections": s["detections"], "joined": joined,
-               "a_identities": len(a.identities), "b_identities": len(b.identities), "flights": s["flights"],
-               "distance_m": distance_m, "output": str(output), "warnings": warnings}
-    line = (f"{len(a.identities)} + {len(b.identities)} identities, {joined} seen in both (within {distance_m} m) "
-            f"→ {s['identities']} identities, {s['detections']} detections → {output}")
+               "a_identities": a_identities, "b_identities": len(b.identities), "flights": s["flights"],
+               "distance_m": distance_m, "output": str(output), "warnings": warnings, **tiled}
+    where = f" ({tiled['retiled']} of its tiles rewritten, {tiled['tiles']} now)" if tiled else ""
+    line = (f"{a_identities} + {len(b.identities)} identities, {joined} seen in both (within {distance_m} m) "
+            f"→ {s['identities']} identities, {s['detections']} detections → {output}{where}")
     report(summary, as_json, [line])
 
 
@@ -121,6 +149,27 @@ def convert(path, output, version, overwrite, as_json) -> None:
     per_identity = f", {summary['bytes_per_identity']} per identity" if n else ""
     line = (f"{printable(path)} (version {dictionary.file_version}, {dictionary.file_bytes} bytes) → "
             f"{printable(output)} (version {version}, {written} bytes{per_identity})")
+    report(summary, as_json, [line])
+
+
+@kr_dict.command()
+@_dict_argument
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Tile folder to write.")
+@click.option("--cell-m", default=CELL_M, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Side of a tile's square of ground, metres of the dictionary's local frame.")
+@overwrite_option
+@json_option
+def tile(path, output, cell_m, overwrite, as_json) -> None:
+    """Split DICT into a folder of tiles by ground cell (manifest.json + tiles/), which kr-locate reads a few at a
+    time; a tile folder DICT is re-tiled."""
+    tiled = write_tiles(whole(load_dictionary(path)), output, cell_m, overwrite)
+    s = tiled.manifest()
+    most = max(t.identities for t in tiled.tiles.values())
+    summary = {"path": str(path), "output": str(output), "cell_m": cell_m, "tiles": len(tiled.tiles),
+               "identities": s["identities"], "detections": s["detections"], "views": s["views"],
+               "max_tile_identities": most, "bytes": tiled.bytes}
+    line = (f"{printable(path)}: {s['identities']} identities → {len(tiled.tiles)} tiles of {cell_m:g} m (at most "
+            f"{most} identities in one), {tiled.bytes} bytes → {printable(output)}")
     report(summary, as_json, [line])
 
 

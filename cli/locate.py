@@ -5,24 +5,28 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
 import click
 
 from keyregion.calibration import levelled_rows
+from keyregion.dashboard import Dashboard, video_codec
 from keyregion.detection import detection_source
-from keyregion.dictionary import IdentityDictionary
 from keyregion.errors import InputError
 from keyregion.fileio import atomic_files, check_new
 from keyregion.filtering import FilterConfig
 from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
-from keyregion.localization import (KEY_REGION, ChainConfig, FocusConfig, LocateConfig, build_localizer, locate_flight,
-                                    localizer_modes, stage_seconds)
+from keyregion.live import LiveConfig, LiveInput, LiveSpec
+from keyregion.localization import (FUSED, KEY_REGION, ChainConfig, FocusConfig, LocateConfig, build_localizer,
+                                    default_mode, locate_flight, locate_frames, localizer_modes, stage_seconds)
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
+from keyregion.odometry import VisualOdometry
 from keyregion.plots import plot_errors, plot_track
 from keyregion.registration import registrar_engines
+from keyregion.tiles import load_dictionary
 from keyregion.tracks import track_summary, with_errors, write_geojson, write_gpx, write_track_csv
 
 from ._common import (detections_option, detector_options, entry_point, json_option, overwrite_option, quiet_option,
@@ -43,15 +47,65 @@ def _latlon(ctx, param, value):
     return lat, lon
 
 
+def live_options(command):
+    """`--live SOURCE` with its `--telemetry URL`, `--camera JSON` and `--telemetry-timeout`,
+    handed to the command as one `live: LiveSpec | None` (checked here, before any slow work)."""
+
+    @functools.wraps(command)
+    def with_live(*args, live_source, telemetry_url, camera_path, telemetry_timeout, **kwargs):
+        given = {"--telemetry URL": telemetry_url, "--camera JSON": camera_path}
+        if live_source is None:
+            if any(given.values()):
+                raise click.UsageError("--telemetry and --camera go with --live SOURCE")
+            return command(*args, live=None, **kwargs)
+        missing = [name for name, value in given.items() if value is None]
+        if missing:
+            raise click.UsageError(f"--live needs {' and '.join(missing)}")
+        live = LiveSpec.checked(live_source, telemetry_url, camera_path,
+                                LiveConfig(first_telemetry_s=telemetry_timeout))
+        return command(*args, live=live, **kwargs)
+
+    options = [
+        click.option("--live", "live_source", metavar="SOURCE",
+                     help="Localize a live source instead of FLIGHT: a video file (played at its own rate), a stream "
+                          "URL (rtsp://…, udp://…, through FFmpeg) or a camera (0, /dev/video0); newest frame "
+                          "only."),
+        click.option("--telemetry", "telemetry_url", metavar="URL",
+                     help="--live: the autopilot's MAVLink (ATTITUDE, GLOBAL_POSITION_INT), e.g. udpin:0.0.0.0:14551."),
+        click.option("--camera", "camera_path", type=click.Path(path_type=Path),
+                     help="--live: the camera's intrinsics, a flight.json or {width, height, fx, fy, cx, cy[, dist]}."),
+        click.option("--telemetry-timeout", type=float, default=LiveConfig().first_telemetry_s, show_default=True,
+                     help="--live: seconds to wait for the first telemetry before giving up."),
+    ]
+    for option in reversed(options):
+        with_live = option(with_live)
+    return with_live
+
+
+def _flight_or_live(flight_path: Path | None, live: LiveSpec | None, flight_only: dict[str, object]) -> None:
+    """FLIGHT or --live, exactly one; with --live, none of the options only a flight folder has."""
+    if (flight_path is None) == (live is None):
+        raise click.UsageError("give a FLIGHT folder or --live SOURCE (one of them)")
+    given = [name for name, value in flight_only.items() if value] if live else []
+    if given:
+        raise click.UsageError(f"{', '.join(given)}: only with a FLIGHT folder, not with --live")
+
+
 @click.command(help=__doc__)
-@click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
+@click.argument("flight_path", metavar="[FLIGHT]", type=click.Path(path_type=Path), required=False)
 @click.option("--dictionary", "dictionary_path", type=click.Path(path_type=Path),
-              help="Identity dictionary from kr-map (key-region mode).")
-@click.option("--mode", type=click.Choice(localizer_modes()), default=KEY_REGION, show_default=True,
-              help="key-region (cars against the dictionary) or a keypoint engine against --map.")
+              help="Identity dictionary from kr-map, or a tile folder from kr-dict tile (key-region mode).")
+@click.option("--mode", type=click.Choice(localizer_modes()),
+              help="key-region (cars against the dictionary), fused (cars, keypoints against --map where no car is "
+                   "in view, and visual odometry in one filter) or a keypoint engine against --map "
+                   "[default: fused with --dictionary and --map, else key-region].")
 @click.option("--map", "map_path", type=click.Path(path_type=Path), help="Reference map (keypoint modes; plots).")
 @click.option("--fallback", type=click.Choice(sorted(registrar_engines(indexed_only=True))),
-              help="Key-region mode: where too few cars are in view, localize by this keypoint engine against --map.")
+              help="Key-region and fused modes: where too few cars are in view, localize by this keypoint engine "
+                   "against --map [fused: sift].")
+@click.option("--odometry/--no-odometry", default=None,
+              help="Fuse frame-to-frame visual odometry (the ground's motion between frames): coasting follows it "
+                   "[default: on in fused mode, off otherwise].")
 @click.option("--index", "index_path", type=click.Path(path_type=Path),
               help="Map index file (kr-index); built and saved here when missing.")
 @click.option("--weights", "weights_path", type=click.Path(path_type=Path),
@@ -85,6 +139,10 @@ def _latlon(ctx, param, value):
 @click.option("--mavlink-vision", is_flag=True,
               help="Also VISION_POSITION_ESTIMATE about the first lock (autopilot/both; PX4's external vision).")
 @click.option("--realtime", is_flag=True, help="Pace the frames by their timestamps (for a live ground station).")
+@click.option("--dashboard", "dashboard_path", type=click.Path(path_type=Path),
+              help="Also write a video of the run (.mp4 or .avi): each frame with its cars and matches, the map "
+                   "with the track and footprint, and error/sigma/lock over time.")
+@live_options
 @detector_options
 @detections_option
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
@@ -92,52 +150,73 @@ def _latlon(ctx, param, value):
 @overwrite_option
 @quiet_option
 @json_option
-def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, weights_path, output, truth_path, k,
-           prob_threshold, level_from_overlaps, chain_frames, focus, init_latlon, coast_s, mavlink_url, mavlink_profile,
-           mavlink_rate, mavlink_vision, realtime, detector, detections_path, backbone_weights, overwrite, quiet,
-           as_json) -> None:
-    output = output or Path(f"{Path(flight_path).name}_track.csv")
+def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, index_path, weights_path, output,
+           truth_path, k, prob_threshold, level_from_overlaps, chain_frames, focus, init_latlon, coast_s, mavlink_url,
+           mavlink_profile, mavlink_rate, mavlink_vision, realtime, dashboard_path, detector, detections_path,
+           backbone_weights, overwrite, quiet, as_json, live) -> None:
+    _flight_or_live(flight_path, live, {"--realtime": realtime, "--level-from-overlaps": level_from_overlaps,
+                                        "--detections": detections_path, "--dashboard": dashboard_path})
+    output = output or Path(f"{Path(flight_path).name if live is None else 'live'}_track.csv")
     outputs = output_set(output)
+    if dashboard_path:  # a name no codec writes fails before any frame is processed
+        video_codec(dashboard_path)
+        outputs["dashboard"] = dashboard_path
     check_new(outputs.values(), overwrite)
-    flight = Flight.open(flight_path)
+    flight = Flight.open(flight_path) if live is None else None
     if level_from_overlaps:
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
     truth = read_truth(truth_path) if truth_path else None
     ref_map = ReferenceMap.open(map_path) if map_path else None
-    dictionary = IdentityDictionary.load(dictionary_path) if dictionary_path and mode == KEY_REGION else None
-    localizer = build_localizer(mode, flight.camera, dictionary=dictionary, ref_map=ref_map, index=index_path,
+    mode = mode or default_mode(dictionary_path is not None, map_path is not None)
+    dictionary = load_dictionary(dictionary_path) if dictionary_path and mode in (KEY_REGION, FUSED) else None
+    camera = live.camera if live else flight.camera
+    localizer = build_localizer(mode, camera, dictionary=dictionary, ref_map=ref_map, index=index_path,
                                 config=LocateConfig(k=k, prob_threshold=prob_threshold,
                                                     chain=ChainConfig(frames=chain_frames),
                                                     focus=FocusConfig(window=focus, reuse=focus)), fallback=fallback,
                                 engine_options=None if weights_path is None else {"weights": str(weights_path)},
                                 backbone_weights=backbone_weights, progress=not quiet)
-    source = detection_source(flight.frame_names, detector, detections_path) \
-        if mode == KEY_REGION else None
+    source = detection_source(flight.frame_names if flight else [], detector, detections_path) \
+        if mode in (KEY_REGION, FUSED) else None
+    odometer = VisualOdometry(camera) if (mode == FUSED if odometry is None else odometry) else None
     filter_config = FilterConfig(coast_s=coast_s)
     if mavlink_url:  # a bad URL or rate fails before any frame is processed
         parse_url(mavlink_url)
         mavlink_config = MavlinkConfig(profile=mavlink_profile, rate_hz=mavlink_rate, vision_position=mavlink_vision,
                                        filter_config=filter_config)
-    frames = locate_flight(flight, localizer, source, filter_config, init_latlon, progress=not quiet)
+    live_input = LiveInput(live) if live else None   # opened in the stack below, once the localizer is ready
+    frames = locate_flight(flight, localizer, source, filter_config, init_latlon, progress=not quiet,
+                           odometry=odometer) if flight else \
+        locate_frames(live_input.frames(), localizer, source, filter_config, init_latlon, progress=not quiet,
+                      odometry=odometer)
     start = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        bridge = stack.enter_context(MavlinkBridge(mavlink_url, mavlink_config)) if mavlink_url else None
-        pacer = Pacer() if realtime else None
-        results = []
-        for result in frames:
-            if pacer:
-                pacer.wait(result.point.time_s)
-            if bridge:
-                bridge.update(result.point)
-            results.append(dataclasses.replace(result, image=None))   # a flight's frames do not fit in memory
-    seconds = time.perf_counter() - start
-    points = [r.point for r in results]
-    if truth is not None:
-        points = with_errors(points, truth)
-        if not {row.frame for row in truth} & {p.frame for p in points}:  # a track without any position is a result
-            raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
     identities = dictionary.centers_latlon() if dictionary is not None else None
-    with atomic_files(list(outputs.values()), overwrite) as stage:
+    with atomic_files(list(outputs.values()), overwrite) as stage:  # the dashboard is written as frames come
+        with contextlib.ExitStack() as stack:
+            bridge = stack.enter_context(MavlinkBridge(mavlink_url, mavlink_config)) if mavlink_url else None
+            if live_input:
+                stack.enter_context(live_input)
+            camera_size = (camera.width, camera.height)
+            dashboard = stack.enter_context(Dashboard(stage(dashboard_path), camera_size, localizer.frame, flight.fps,
+                                                      ref_map, identities, truth)) if dashboard_path else None
+            pacer = Pacer() if realtime else None
+            results = []
+            for result in frames:
+                if pacer:
+                    pacer.wait(result.point.time_s)
+                if bridge:
+                    bridge.update(result.point)
+                if live_input:
+                    live_input.delivered(result.point.frame)
+                if dashboard:
+                    dashboard.write(result)
+                results.append(dataclasses.replace(result, image=None))   # a flight's frames do not fit in memory
+        seconds = time.perf_counter() - start
+        points = [r.point for r in results]
+        if truth is not None:
+            points = with_errors(points, truth)
+            if not {row.frame for row in truth} & {p.frame for p in points}:  # a track without any position is a result
+                raise InputError(f"{truth_path}: no frame of it matches this flight's frames")
         write_track_csv(stage(outputs["track"]), points)
         write_geojson(stage(outputs["geojson"]), points)
         write_gpx(stage(outputs["gpx"]), points)
@@ -153,8 +232,14 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, index_path, w
              f"at {summary['fps']} frames/s → {output}"]
     if "mean_error_m" in summary:
         lines.append(f"error against truth: mean {summary['mean_error_m']:.2f} m, median "
-                     f"{summary['median_error_m']:.2f} m, max {summary['max_error_m']:.2f} m")
+                     f"{summary['median_error_m']:.2f} m, max {summary['max_error_m']:.2f} m, "
+                     f"{summary['wrong_locks']} wrong locks (> 10 m)")
+    if live_input:
+        summary["live"] = live_input.summary()
+        lines += live_input.lines()
     report(summary, as_json, lines)
+    if live_input:
+        live_input.raise_if_interrupted()
 
 
 def output_set(track: Path) -> dict[str, Path]:

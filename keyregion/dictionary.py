@@ -175,33 +175,39 @@ class IdentityDictionary:
         return doc
 
     @classmethod
-    def from_json(cls, doc: Any) -> IdentityDictionary:
-        """Build from a parsed document, after `validate` (so a bad one never gets half-used)."""
-        rows = iter(_validated(doc))
+    def from_json(cls, doc: Any, encoder_checked: bool = False) -> IdentityDictionary:
+        """Build from a parsed document, after `validate` (so a bad one never gets half-used);
+        `encoder_checked`: its encoder was validated already (a tile's, with its folder's manifest)."""
+        rows = iter(_validated(doc, encoder_checked))
         dictionary = cls(doc["source"], doc["detector"], doc["association"], doc["encoder"],
                          [Identity.from_json(i, rows) for i in doc["identities"]], doc["created"],
                          int(doc["descriptor_dim"]))
         dictionary.file_version = doc["version"]
         return dictionary
 
-    def save(self, path: str | Path, overwrite: bool = False, version: int = VERSION) -> Path:
-        """Validate, then write atomically: an existing file is replaced only with `overwrite` and only whole.
-        `version` 1 is for keyregion releases that read only it (a file three times the size).
-
-        The file has one line per top-level key and per identity (version 2's descriptors: the last
-        line), so `grep`, `wc -l` and diffs work.
-        """
+    def to_text(self, version: int = VERSION, with_encoder: bool = True) -> str:
+        """The file's text, validated: one line per top-level key and per identity (version 2's
+        descriptors: the last line), so `grep`, `wc -l` and diffs work. Without `with_encoder`: a
+        tile's text (keyregion/tiles.py), whose folder's manifest holds the encoder once."""
         doc = self.to_json(version)
-        try:
-            validate(doc)
-        except DictionaryError as exc:
-            raise DictionaryError(f"not saving {path}: {exc}") from None
+        validate(doc)
+        if not with_encoder:
+            del doc["encoder"]
         identities = doc.pop("identities")
         tail = f',\n"descriptors":{_dumps(doc.pop("descriptors"))}' if "descriptors" in doc else ""
         head = ",\n".join(f"{json.dumps(k)}:{_dumps(v)}" for k, v in doc.items())
         body = ",\n".join(_dumps(i) for i in identities)
+        return "{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]" + tail + "}\n"
+
+    def save(self, path: str | Path, overwrite: bool = False, version: int = VERSION) -> Path:
+        """Validate, then write atomically: an existing file is replaced only with `overwrite` and only whole.
+        `version` 1 is for keyregion releases that read only it (a file three times the size)."""
+        try:
+            text = self.to_text(version)
+        except DictionaryError as exc:
+            raise DictionaryError(f"not saving {path}: {exc}") from None
         with atomic_open(path, "w", overwrite=overwrite, encoding="utf-8") as fh:
-            fh.write("{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]" + tail + "}\n")
+            fh.write(text)
         return Path(path)
 
     @classmethod
@@ -216,11 +222,23 @@ class IdentityDictionary:
             raise DictionaryError(f"{path}: is a folder, expected an identity dictionary .json file") from None
         except OSError as exc:
             raise DictionaryError(f"{path}: cannot read ({exc.strerror})") from None
+        return cls.from_bytes(data, path)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, path: str | Path, encoder: dict | None = None) -> IdentityDictionary:
+        """A dictionary file's bytes, read from `path`, as `load` reads them. `encoder`: a tile's
+        shared encoder (keyregion/tiles.py), validated with its manifest, put in before the rest of
+        the document is validated."""
         try:
-            dictionary = cls.from_json(_parse(data))
+            doc = _parse(data)
+            if encoder is not None and isinstance(doc, dict):
+                if "encoder" in doc:
+                    raise DictionaryError("has an encoder of its own, but a tile shares its folder's (manifest.json)")
+                doc = {**doc, "encoder": encoder}
+            dictionary = cls.from_json(doc, encoder_checked=encoder is not None)
         except DictionaryError as exc:
             raise DictionaryError(f"{path}: {exc}") from None
-        dictionary.path, dictionary.file_bytes = path, len(data)
+        dictionary.path, dictionary.file_bytes = Path(path), len(data)
         return dictionary
 
     # -- queries ----------------------------------------------------------------------------
@@ -295,13 +313,16 @@ def rectangle_latlon(frame: LocalFrame, center_latlon: tuple[float, float], leng
 # -- merging ----------------------------------------------------------------------------------
 
 
-def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5) -> IdentityDictionary:
+def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5,
+          first_new_id: int | None = None) -> IdentityDictionary:
     """Join two mapping flights over overlapping ground into one dictionary.
 
     Identities whose ground centres are mutual nearest neighbours within `distance_m` (in
     `a`'s local frame) become one: detections concatenated, centre, size and heading the
     detection-weighted means, the quad rebuilt as that rectangle. `a`'s ids are kept; `b`'s
-    other identities follow with new ids. `b`'s flights are appended to `source.merged_from`.
+    other identities follow with new ids, from `first_new_id` (default: after `a`'s; a tile
+    folder's `a` is some of its tiles, and its ids go on from the whole folder's). `b`'s flights
+    are appended to `source.merged_from`.
     """
     if not distance_m > 0:
         raise DictionaryError(f"merge distance {distance_m} m must be > 0")
@@ -316,7 +337,7 @@ def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5)
 
     identities = [replace(x, detections=list(x.detections)) if k not in pairs
                   else _join(frame, x, moved(b.identities[pairs[k]])) for k, x in enumerate(a.identities)]
-    next_id = max((x.id for x in a.identities), default=-1) + 1
+    next_id = max((x.id for x in a.identities), default=-1) + 1 if first_new_id is None else first_new_id
     joined = set(pairs.values())
     rest = [y for k, y in enumerate(b.identities) if k not in joined]
     identities += [moved(y, id=next_id + k) for k, y in enumerate(rest)]
@@ -391,8 +412,8 @@ def check_encoder_params(params: Any, where: str = "encoder.params") -> None:
         raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path)), [where]))
 
 
-@lru_cache(maxsize=2)
-def _validator(version: int) -> Draft202012Validator:
+@lru_cache(maxsize=4)
+def _validator(version: int, encoder_checked: bool = False) -> Draft202012Validator:
     """The schema for one version: its version branch (`allOf`) resolved, so that jsonschema walks the
     identities once, not twice, and version 1's descriptor items left to numpy (`_descriptor_rows`):
     jsonschema takes ~3 ms per 800 numbers."""
@@ -403,6 +424,8 @@ def _validator(version: int) -> Draft202012Validator:
     del fast["$defs"]["descriptor_numbers"]["items"]
     kind = "descriptor_row" if version == 2 else "descriptor_numbers"
     fast["$defs"]["detection"]["properties"]["descriptor"] = {"$ref": f"#/$defs/{kind}"}
+    if encoder_checked:   # a tile's, checked with its folder's manifest: ~20 ms a tile saved (Flight Path #1's)
+        fast["properties"]["encoder"] = {"type": "object"}
     return Draft202012Validator(fast)
 
 
@@ -415,9 +438,9 @@ def validate(doc: Any) -> None:
     _validated(doc)
 
 
-def _validated(doc: Any) -> np.ndarray:
+def _validated(doc: Any, encoder_checked: bool = False) -> np.ndarray:
     """`validate`, returning what it had to read anyway: the descriptors, float32, one row per encoded
-    detection in file order."""
+    detection in file order. `encoder_checked`: but for the encoder, validated already."""
     if not isinstance(doc, dict):
         raise DictionaryError(f"not an identity dictionary: the JSON is {_describe(doc)}, expected an object")
     if doc.get("format") != FORMAT:
@@ -430,11 +453,11 @@ def _validated(doc: Any) -> np.ndarray:
         raise DictionaryError(f"version: {version} is newer than this keyregion reads ({VERSION}): upgrade keyregion")
     if version not in VERSIONS or type(version) is not int:   # before the schema, whose checks depend on it
         raise DictionaryError(f"version: {_describe(version)}, expected {' or '.join(map(str, VERSIONS))}")
-    _check_finite(doc, [])
-    errors = list(_validator(version).iter_errors(doc))
+    _check_finite({k: v for k, v in doc.items() if k != "encoder"} if encoder_checked else doc, [])
+    errors = list(_validator(version, encoder_checked).iter_errors(doc))
     if errors:
         raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path))))
-    _check_semantics(doc)
+    _check_semantics(doc, encoder_checked)
     return _descriptor_rows(doc)
 
 
@@ -450,7 +473,7 @@ def _check_finite(value: Any, path: list) -> None:
             _check_finite(v, [*path, k])
 
 
-def _check_semantics(doc: dict) -> None:
+def _check_semantics(doc: dict, encoder_checked: bool = False) -> None:
     for k, src in enumerate([doc["source"], *doc["source"].get("merged_from", [])]):
         where = "source" if k == 0 else f"source.merged_from[{k - 1}]"
         if src["registered_frames"] > src["frames"]:
@@ -458,11 +481,12 @@ def _check_semantics(doc: dict) -> None:
                                   f"{src['frames']}")
     n_flights = 1 + len(doc["source"].get("merged_from", []))
     encoder = doc["encoder"]
-    if encoder["format"] != ENCODER_FORMAT:
-        raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
-    if encoder["version"] != ENCODER_VERSION:
-        raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSION}")
-    _check_encoder_layers(encoder)
+    if not encoder_checked:
+        if encoder["format"] != ENCODER_FORMAT:
+            raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
+        if encoder["version"] != ENCODER_VERSION:
+            raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSION}")
+        _check_encoder_layers(encoder)
     identities = doc["identities"]
     if not identities:
         return

@@ -12,6 +12,12 @@ Measurement noise follows the lock strength (the caller turns it into `Measureme
 so confident fixes move the state more than weak ones. A chi-square gate keeps a wrong fix
 from pulling the track away, and a re-acquisition rule keeps the gate from locking the filter
 out for good when it is the track, not the fix, that is wrong.
+
+Visual odometry (`odometry.py`) enters as a `Displacement`: the motion since the previous
+step, a measurement of the difference of two positions. It is fused by stochastic cloning
+(the previous position joins the state for the update), so it constrains where the camera
+went, not where it is, and between fixes the track follows the ground instead of a constant
+velocity, for up to `odometry_coast_s`.
 """
 
 from __future__ import annotations
@@ -66,6 +72,16 @@ class FilterConfig:
       fixes, is taken to be wrong (locked onto a bad fix, or lost the vehicle) and it
       re-initialises on the next rejected fix. Equal to `coast_s`: once the track would have
       lapsed to `nofix` anyway, persistent fixes deserve trust.
+    - `odometry_coast_s` (30.0): how long odometry (`Displacement`) alone may carry the track
+      after the last fix, as long as it keeps coming (a gap longer than `coast_s` ends it). Its
+      error grows with the distance flown (about 1 % of it, plus the heading's share), so 30 s at
+      survey speed stays within a few metres; the sigma says how many.
+    - `odometry_gate_chi2` (13.82): the same 99.9 % bound for a displacement against the
+      predicted motion; a frame pair matched on something that moves (a car, a shadow) fails it.
+      A displacement within `min_gate_m` of the predicted one always passes, as a fix does: at a
+      sharp corner (the benchmark flights turn 50-100° between frames) it is the constant-
+      velocity prediction that is wrong, and odometry has already checked its turn against the
+      compass.
     """
 
     accel_sigma_mps2: float = 2.0
@@ -74,6 +90,8 @@ class FilterConfig:
     gate_chi2: float = 13.82
     min_gate_m: float = 10.0
     reacquire_s: float = 3.0
+    odometry_coast_s: float = 30.0
+    odometry_gate_chi2: float = 13.82
 
     def __post_init__(self) -> None:
         _positive("accel_sigma_mps2", self.accel_sigma_mps2)
@@ -82,6 +100,8 @@ class FilterConfig:
         _positive("gate_chi2", self.gate_chi2, allow_inf=True)
         _positive("min_gate_m", self.min_gate_m, allow_zero=True)
         _positive("reacquire_s", self.reacquire_s, allow_zero=True)
+        _positive("odometry_coast_s", self.odometry_coast_s, allow_zero=True)
+        _positive("odometry_gate_chi2", self.odometry_gate_chi2, allow_inf=True)
 
 
 @dataclass(frozen=True)
@@ -110,6 +130,21 @@ class Measurement:
 
 
 @dataclass(frozen=True)
+class Displacement:
+    """How far the camera moved (east, north metres) since the previous step, from visual
+    odometry: a measurement of the difference of two positions, not of either."""
+
+    de: float
+    dn: float
+    sigma_m: float
+
+    def __post_init__(self) -> None:
+        _finite("displacement de", self.de)
+        _finite("displacement dn", self.dn)
+        _positive("displacement sigma_m", self.sigma_m)
+
+
+@dataclass(frozen=True)
 class FilterState:
     """The filter's answer at one time.
 
@@ -119,11 +154,13 @@ class FilterState:
     autopilot takes as GPS speed accuracy). `innovation_m` is the distance (metres) of this
     step's measurement to the prediction, whether accepted or not; None without a measurement
     or when the measurement started the track. `heading_deg` is the last accepted heading.
+    `moved` says a displacement was fused in this step.
     """
 
     time_s: float
     status: str
     accepted: bool
+    moved: bool = False
     e: float | None = None
     n: float | None = None
     ve: float | None = None
@@ -134,18 +171,20 @@ class FilterState:
     speed_sigma_mps: float | None = None
 
     def to_track_point(self, frame: int, local: LocalFrame, alt_m: float | None = None, matches: int = 0,
-                       inliers: int = 0) -> TrackPoint:
+                       inliers: int = 0, sources: str = "") -> TrackPoint:
         """The track record for `frame`, with the local position turned into WGS-84 by `local`."""
         if self.e is None or self.n is None:
-            return TrackPoint(frame, self.time_s, self.status, matches=matches, inliers=inliers)
+            return TrackPoint(frame, self.time_s, self.status, matches=matches, inliers=inliers, sources=sources)
         lat, lon = local.to_latlon(self.e, self.n)
         return TrackPoint(frame, self.time_s, self.status, lat=lat, lon=lon, alt_m=alt_m,
                           heading_deg=self.heading_deg, matches=matches, inliers=inliers,
-                          sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn, speed_sigma_mps=self.speed_sigma_mps)
+                          sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn, speed_sigma_mps=self.speed_sigma_mps,
+                          sources=sources)
 
 
 class TrackFilter:
-    """Constant-velocity Kalman filter stepped once per frame with that frame's timestamp."""
+    """Constant-velocity Kalman filter stepped once per frame with that frame's timestamp, fed
+    position fixes and, where odometry gives them, displacements."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
         self.config = config or FilterConfig()
@@ -156,6 +195,7 @@ class TrackFilter:
         self._kf: KalmanFilter | None = None
         self._time: float | None = None
         self._last_lock: float | None = None
+        self._last_support: float | None = None   # the last fix, or odometry carried on from it
         self._rejecting_since: float | None = None
         self._heading: float | None = None
 
@@ -209,18 +249,48 @@ class TrackFilter:
         self._kf = kf
         self._heading = m.heading_deg
 
-    def step(self, time_s: float, measurement: Measurement | None) -> FilterState:
-        """Advance to `time_s` (strictly after the previous step) and fuse `measurement` if it passes."""
+    def _lapsed(self, time_s: float) -> bool:
+        """Whether the track has already said nofix: no fix for `coast_s`, or odometry alone for
+        longer than `odometry_coast_s` (or with a gap of `coast_s`)."""
+        return self._last_lock is not None and (time_s - self._last_support > self.config.coast_s
+                                                or time_s - self._last_lock > self.config.odometry_coast_s)
+
+    def _displace(self, before: tuple[np.ndarray, np.ndarray], f: np.ndarray, d: Displacement) -> bool:
+        """Fuse a displacement since the previous step (stochastic cloning: the previous position
+        joins the state, z = now - then, and leaves again); False when it fails its gate."""
+        x0, p0 = before
+        kf = self._kf
+        x = np.concatenate([kf.x, x0[:2]])
+        cross = f @ p0[:, :2]                       # covariance of the predicted state with the old position
+        p = np.block([[kf.P, cross], [cross.T, p0[:2, :2]]])
+        h = np.hstack([np.eye(2), np.zeros((2, 2)), -np.eye(2)])
+        r = np.eye(2) * d.sigma_m**2
+        y = np.array([d.de, d.dn]) - h @ x
+        s = h @ p @ h.T + r
+        if float(y @ np.linalg.solve(s, y)) > self.config.odometry_gate_chi2 and np.hypot(*y) > self.config.min_gate_m:
+            return False
+        gain = p @ h.T @ np.linalg.inv(s)
+        keep = np.eye(6) - gain @ h
+        p = keep @ p @ keep.T + gain @ r @ gain.T   # Joseph form: stays symmetric and positive
+        kf.x, kf.P = (x + gain @ y)[:4], p[:4, :4]
+        return True
+
+    def step(self, time_s: float, measurement: Measurement | None,
+             displacement: Displacement | None = None) -> FilterState:
+        """Advance to `time_s` (strictly after the previous step), fuse `displacement` (the motion
+        since the previous step) and then `measurement`, each if it passes its gate."""
         time_s = self._check_time(time_s, strict=True)
-        accepted, innovation = False, None
-        lapsed = self._last_lock is not None and time_s - self._last_lock > self.config.coast_s
-        if self._kf is None or lapsed:  # no track, or one that already said nofix: nothing to gate on
+        accepted, moved, innovation = False, False, None
+        if self._kf is None or self._lapsed(time_s):  # no track, or one that already said nofix: nothing to gate on
             if measurement is not None:
                 self._start(measurement)
                 accepted = True
         else:
+            before = (self._kf.x.copy(), self._kf.P.copy())
             f, q = self._motion(time_s - self._time)
             self._kf.predict(F=f, Q=q)
+            if displacement is not None:
+                moved = self._displace(before, f, displacement)
             if measurement is not None:
                 accepted, innovation = self._gate(measurement, self._kf.x[:2], self._kf.P[:2, :2])
                 if accepted:
@@ -237,16 +307,16 @@ class TrackFilter:
                     accepted = True
         self._time = time_s
         if accepted:
-            self._last_lock, self._rejecting_since = time_s, None
+            self._last_lock = self._last_support = time_s
+            self._rejecting_since = None
             status = "lock"
-        elif self._last_lock is not None and time_s - self._last_lock <= self.config.coast_s:
-            status = "coast"
-        else:
-            status = "nofix"
+        elif moved:
+            self._last_support = time_s
+        if not accepted:
+            status = "coast" if self._last_lock is not None and not self._lapsed(time_s) else "nofix"
         if status == "nofix":
             return FilterState(time_s, status, accepted, innovation_m=innovation)
         x, p = self._kf.x, self._kf.P
-        return FilterState(time_s, status, accepted, e=float(x[0]), n=float(x[1]), ve=float(x[2]), vn=float(x[3]),
-                           sigma_m=math.sqrt((p[0, 0] + p[1, 1]) / 2.0), innovation_m=innovation,
+        return FilterState(time_s, status, accepted, moved, e=float(x[0]), n=float(x[1]), ve=float(x[2]),
+                           vn=float(x[3]), sigma_m=math.sqrt((p[0, 0] + p[1, 1]) / 2.0), innovation_m=innovation,
                            heading_deg=self._heading, speed_sigma_mps=math.sqrt((p[2, 2] + p[3, 3]) / 2.0))
-

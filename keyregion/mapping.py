@@ -27,7 +27,7 @@ from .detection.sliced import Detection
 from .dictionary import DetectionRecord, Identity, IdentityDictionary
 from .encoders import Crop, OmniModeler
 from .errors import InputError
-from .flight import Flight, frame_name
+from .flight import Flight, TelemetryRow, frame_name
 from .georeference import FrameGeoref, Georeferencer, project_box
 from .progress import bar as progress_bar
 
@@ -109,15 +109,17 @@ def spread_views(members: tuple[int, ...], k: int) -> list[int]:
 
 
 def ground_detections(flight: Flight, georeferencer: Georeferencer, detections: DetectionSource,
-                      config: MappingConfig = MappingConfig(), progress: bool = True
+                      config: MappingConfig = MappingConfig(), progress: bool = True,
+                      rows: Sequence[TelemetryRow] | None = None
                       ) -> tuple[list[FrameGeoref], list[GroundDetection], dict[str, float]]:
-    """Pass 1: every frame georeferenced, its whole cars detected and projected to the ground."""
+    """Pass 1: every frame georeferenced, its whole cars detected and projected to the ground
+    (or only `rows`, a run of the flight's frames: a task of a distributed kr-map)."""
     seconds = {"georeference": 0.0, "detect": 0.0}
     width, height = flight.camera.width, flight.camera.height
     needs_image = georeferencer.method == "keypoints" or getattr(detections, "needs_image", True)
     georefs: list[FrameGeoref] = []
     found: list[GroundDetection] = []
-    bar = progress_bar(flight.telemetry, desc="kr-map", unit="frame", disable=not progress)
+    bar = progress_bar(flight.telemetry if rows is None else rows, desc="kr-map", unit="frame", disable=not progress)
     for row in bar:
         image = flight.read_frame(row.frame) if needs_image else None
         start = time.perf_counter()
@@ -171,21 +173,14 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
     that two dictionaries can be merged) or None to fit one on this flight's crops.
     """
     georefs, found, seconds = ground_detections(flight, georeferencer, detections, config, progress)
-    if not found:
-        raise InputError(f"{flight.root}: no cars were found in {sum(g.ok for g in georefs)} georeferenced "
-                         f"frames (of {len(georefs)}): nothing to map")
-
     start = time.perf_counter()
-    identities = supported(associate(found, config.iou_threshold), georefs, flight.camera, config)
+    identities = flight_identities(flight, georefs, found, config)
     seconds["associate"] = time.perf_counter() - start
-    if not identities:
-        raise InputError(f"{flight.root}: no identity of the {len(found)} detections is seen often enough "
-                         f"(--min-detections {config.min_detections}, --min-support {config.min_support}): lower them")
 
     encoder = encoder if encoder is not None else OmniModeler(**config.encoder)
-    views = sorted(v for ident in identities for v in spread_views(ident.members, config.views_per_identity))
+    views = encoded_views(identities, config)
     start = time.perf_counter()
-    crops = _crops(flight, found, views, encoder, progress)
+    crops = view_crops(flight, found, views, encoder, progress)
     seconds["crop"] = time.perf_counter() - start
     if not hasattr(encoder, "layer_models_"):
         start = time.perf_counter()
@@ -195,12 +190,31 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
     vectors = dict(zip(views, encoder.transform([crops[v] for v in views])))
     seconds["encode"] = time.perf_counter() - start
 
-    dictionary = _dictionary(flight, georeferencer, detections, config, encoder, found, identities, georefs, vectors)
+    dictionary = flight_dictionary(flight, georeferencer, detections, config, encoder, found, identities, georefs,
+                                   vectors)
     return MappingResult(dictionary, georefs, found, identities, seconds)
 
 
-def _crops(flight: Flight, found: list[GroundDetection], views: list[int], encoder: OmniModeler,
-           progress: bool) -> dict[int, Crop]:
+def flight_identities(flight: Flight, georefs: Sequence[FrameGeoref], found: list[GroundDetection],
+                      config: MappingConfig) -> list[GroundIdentity]:
+    """Pass 1's ground detections associated into the identities seen often enough."""
+    if not found:
+        raise InputError(f"{flight.root}: no cars were found in {sum(g.ok for g in georefs)} georeferenced "
+                         f"frames (of {len(georefs)}): nothing to map")
+    identities = supported(associate(found, config.iou_threshold), georefs, flight.camera, config)
+    if not identities:
+        raise InputError(f"{flight.root}: no identity of the {len(found)} detections is seen often enough "
+                         f"(--min-detections {config.min_detections}, --min-support {config.min_support}): lower them")
+    return identities
+
+
+def encoded_views(identities: Sequence[GroundIdentity], config: MappingConfig) -> list[int]:
+    """The detections (indices into pass 1's) that get a descriptor, in detection order."""
+    return sorted(v for ident in identities for v in spread_views(ident.members, config.views_per_identity))
+
+
+def view_crops(flight: Flight, found: list[GroundDetection], views: list[int], encoder: OmniModeler,
+               progress: bool) -> dict[int, Crop]:
     """Canonical crops of the chosen views, reading each frame that holds one once."""
     by_frame: dict[int, list[int]] = {}
     for v in views:
@@ -213,9 +227,10 @@ def _crops(flight: Flight, found: list[GroundDetection], views: list[int], encod
     return crops
 
 
-def _dictionary(flight: Flight, georeferencer: Georeferencer, detections, config: MappingConfig,
-                encoder: OmniModeler, found: list[GroundDetection], identities: list[GroundIdentity],
-                georefs: list[FrameGeoref], vectors: dict[int, np.ndarray]) -> IdentityDictionary:
+def flight_dictionary(flight: Flight, georeferencer: Georeferencer, detections, config: MappingConfig,
+                      encoder: OmniModeler, found: list[GroundDetection], identities: list[GroundIdentity],
+                      georefs: list[FrameGeoref], vectors: dict[int, np.ndarray]) -> IdentityDictionary:
+    """One flight's identities, each detection with its descriptor where it was encoded."""
     frame = georeferencer.frame
     records = []
     for number, ident in enumerate(identities):

@@ -295,7 +295,7 @@ class MavlinkBridge:
         self.config = config or MavlinkConfig()
         self.url = url
         endpoint = parse_url(url)
-        self._conn = _connect(endpoint, url, self.config)
+        self._conn = connect(endpoint, url, self.config)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._closed = False
@@ -579,15 +579,16 @@ def _mavutil() -> ModuleType:
     return mavutil
 
 
-def _connect(endpoint: Endpoint, url: str, config: MavlinkConfig) -> Any:
-    """Open the pymavlink link and make sure it speaks MAVLink 2."""
+def connect(endpoint: Endpoint, url: str, identity: Any) -> Any:
+    """Open the pymavlink link as `identity` (its `system_id`, `component_id`: the bridge's
+    config, or a listener's) and make sure it speaks MAVLink 2."""
     kwargs: dict[str, Any] = {"baud": endpoint.baud} if endpoint.baud else {}
     mavutil = _mavutil()
     try:
         if endpoint.device.startswith("udpout:"):  # pymavlink would drop every packet to an unknown host silently
             socket.getaddrinfo(endpoint.device.split(":")[1], None)
-        conn = mavutil.mavlink_connection(endpoint.device, source_system=config.system_id,
-                                          source_component=config.component_id, dialect="common",
+        conn = mavutil.mavlink_connection(endpoint.device, source_system=identity.system_id,
+                                          source_component=identity.component_id, dialect="common",
                                           retries=1, **kwargs)  # tcp: one attempt, then a clear error
     except ImportError as e:
         raise InputError(f"MAVLink URL {url!r} needs pyserial for serial ports: pip install pyserial ({e})") from e

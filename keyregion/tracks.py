@@ -23,8 +23,9 @@ from .flight import TruthRow
 from .geo import ground_distance_m
 
 STATUSES = ("lock", "coast", "nofix")
+SOURCES = ("key-region", "keypoints", "odometry")
 TRACK_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "status", "matches", "inliers", "error_m",
-                 "sigma_m", "ve_mps", "vn_mps")
+                 "sigma_m", "ve_mps", "vn_mps", "sources")
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,8 @@ class TrackPoint:
     `ve_mps`/`vn_mps` the estimated velocity east/north; `error_m` is filled only against truth.
     `speed_sigma_mps` is the 1-sigma per axis of that velocity (the autopilot's GPS speed
     accuracy); it is not a track CSV column, so a track read back from CSV has None.
+    `sources` names what the filter took in at this frame, '+'-joined: `key-region`,
+    `keypoints` (an accepted fix of that kind) and `odometry` (the motion since the last frame).
     """
 
     frame: int
@@ -51,6 +54,7 @@ class TrackPoint:
     ve_mps: float | None = None
     vn_mps: float | None = None
     speed_sigma_mps: float | None = None
+    sources: str = ""
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -75,7 +79,7 @@ def _cell(point: TrackPoint, column: str) -> str:
     value = getattr(point, column)
     if value is None:
         return ""
-    if column == "status":
+    if column in ("status", "sources"):
         return value
     if column in _INT_COLUMNS:
         return str(int(value))
@@ -97,6 +101,10 @@ def _parse(path: Path, line: int, column: str, text: str) -> int | float | str |
     if column == "status":
         if text not in STATUSES:
             raise InputError(f"{path}:{line}: status {text!r} is not one of {', '.join(STATUSES)}")
+        return text
+    if column == "sources":
+        if text and not set(text.split("+")) <= set(SOURCES):
+            raise InputError(f"{path}:{line}: sources {text!r} is not a '+'-list of {', '.join(SOURCES)}")
         return text
     if not text:
         if column in _REQUIRED:
@@ -215,9 +223,14 @@ def with_errors(points: Sequence[TrackPoint], truth_rows: Sequence[TruthRow]) ->
     return out
 
 
+WRONG_LOCK_M = 10.0
+"""A locked frame this far from the truth is a wrong lock: counted apart, never averaged away."""
+
+
 def track_summary(points: Sequence[TrackPoint]) -> dict[str, int | float]:
     """Counts per status and lock_rate (locked / frames, 0.0 for an empty track); with errors,
-    their mean, median, RMSE, max and 95th percentile over the frames that have one."""
+    their mean, median, RMSE, max and 95th percentile over the frames that have one, and the
+    wrong locks (locked frames over `WRONG_LOCK_M` off)."""
     frames = len(points)
     counts = {s: sum(p.status == s for p in points) for s in STATUSES}
     summary: dict[str, int | float] = {
@@ -236,5 +249,7 @@ def track_summary(points: Sequence[TrackPoint]) -> dict[str, int | float]:
             rmse_m=float(np.sqrt(np.mean(errors**2))),
             max_error_m=float(errors.max()),
             p95_error_m=float(np.percentile(errors, 95)),
+            wrong_locks=sum(p.status == "lock" and p.error_m is not None and p.error_m > WRONG_LOCK_M
+                            for p in points),
         )
     return summary

@@ -105,8 +105,10 @@ def test_the_real_check_list_skips_a_check_whose_folder_is_missing(tmp_path):
 
 def test_the_real_checks_are_named_once_each():
     names = [c.name for c in real.CHECKS]
-    assert names == ["cats-vehicles", "aerial-cars", "uas-columbus", "ilkeston", "brighton-beach", "uav-satellite-pairs"]
-    assert len({c.folder for c in real.CHECKS}) == len(names)
+    assert names == ["cats-vehicles", "aerial-cars", "uas-columbus", "ilkeston", "ilkeston-keypoints", "brighton-beach",
+                     "brighton-beach-keypoints", "uav-satellite-pairs"]
+    assert len(set(names)) == len(names)
+    assert {c.folder for c in real.CHECKS if c.name.endswith("-keypoints")} == {"ilkeston", "brighton-beach"}
 
 
 def test_real_writes_its_page_and_json_summary_with_every_check_skipped(tmp_path, capsys):

@@ -222,6 +222,7 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mavlink", "udpout:127.0.0.1:9",
       "--mavlink-vision"], "profile autopilot or both"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--fallback", "sift"], "pass --map"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mode", "fused"], "fused mode needs"),
 ])
 def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):
     fill = {"flight": locate_flight_folder, "out": tmp_path / "t.csv", "missing": tmp_path / "nope",
@@ -248,6 +249,26 @@ def test_kr_locate_falls_back_to_keypoints_where_no_cars_are_in_view(kr_mapped, 
     assert LOCATE_KEYS <= set(summary) and summary["lock_rate"] > 0.25  # 10 of 18 frames when written
     assert summary["median_error_m"] < 5.0  # keypoint fixes, in the dictionary's frame
     assert "register" in summary["stage_seconds"]
+
+
+def test_kr_locate_fuses_cars_keypoints_and_odometry_where_a_dictionary_and_a_map_are_given(
+        kr_mapped, locate_flight_folder, pipeline_world, tmp_path):
+    # no car in the first 9 frames: those fixes come from keypoints, and odometry joins every frame pair
+    detections = json.loads((locate_flight_folder / DETECTIONS).read_text())
+    few = tmp_path / "few-cars.json"
+    few.write_text(json.dumps({name: [] if i < 9 else boxes
+                               for i, (name, boxes) in enumerate(sorted(detections.items()))}))
+    track = tmp_path / "fused.csv"
+    code, out, err = run(kr_locate, [locate_flight_folder, "--dictionary", kr_mapped[2],
+                                     "--map", pipeline_world / "map.tif", "--detections", few, "-o", track, "-q",
+                                     "--json", "--truth", locate_flight_folder / "truth.csv"])
+    assert code == 0, err
+    summary = summary_of(out)
+    assert summary["mode"] == "fused" and "odometry" in summary["stage_seconds"]
+    sources = [row["sources"] for row in read_rows(track)[1]]
+    assert any("keypoints" in s for s in sources[:9]) and any("key-region" in s for s in sources[9:])
+    assert sum("odometry" in s for s in sources) >= len(sources) // 2, sources
+    assert summary["median_error_m"] < 2.0
 
 
 def test_kr_locate_refuses_the_truth_of_another_flight(kr_mapped, locate_flight_folder, tmp_path):

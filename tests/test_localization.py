@@ -443,7 +443,7 @@ def test_a_fix_is_trusted_only_when_enough_of_its_matches_came_from_appearance(e
 class StubLocalizer:
     """Answers every frame with one `Fix` (its stage taking `seconds`) and remembers its priors."""
 
-    frame, needs_prior, warnings = FRAME, False, []
+    frame, needs_prior, source, warnings = FRAME, False, "key-region", []
 
     def __init__(self, fix: Fix, stage: str, seconds: float) -> None:
         self.fix, self.stage, self.seconds, self.calls = fix, stage, seconds, []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import xml.etree.ElementTree as ET
@@ -71,6 +72,16 @@ def test_with_errors_and_track_summary_on_a_hand_made_example():
     assert s["rmse_m"] == pytest.approx(math.sqrt(26.0), abs=1e-3)
     assert s["max_error_m"] == pytest.approx(10.0, abs=1e-3)
     assert s["p95_error_m"] == pytest.approx(8.8, abs=1e-3)  # linear interpolation between 4 and 10
+    assert s["wrong_locks"] == 0   # the 10 m frame coasts
+
+
+def test_a_locked_frame_over_ten_metres_off_is_a_wrong_lock():
+    points = [dataclasses.replace(p, status="lock") if p.has_position else p
+              for p in with_errors(hand_made_track(), truth_rows())]
+    assert track_summary(points)["wrong_locks"] == 0   # exactly 10 m is not over it
+    far = [dataclasses.replace(p, error_m=p.error_m + 0.5) if p.error_m == pytest.approx(10.0, abs=1e-3) else p
+           for p in points]
+    assert track_summary(far)["wrong_locks"] == 1
 
 
 def test_summary_without_truth_has_no_error_keys():
@@ -80,13 +91,16 @@ def test_summary_without_truth_has_no_error_keys():
 
 
 def test_track_csv_round_trips_exactly(tmp_path):
-    points = [TrackPoint(0, 0.25, "lock", 40.12345678, -83.87654321, 61.5, 271.25, 14, 9, 1.234, 2.5, 0.125, -9.875),
-              TrackPoint(1, 1.3, "coast", 40.1234, -83.8765, None, None, 0, 0, None, 6.75, 0.125, -9.875),
+    points = [TrackPoint(0, 0.25, "lock", 40.12345678, -83.87654321, 61.5, 271.25, 14, 9, 1.234, 2.5, 0.125, -9.875,
+                         sources="key-region+odometry"),
+              TrackPoint(1, 1.3, "coast", 40.1234, -83.8765, None, None, 0, 0, None, 6.75, 0.125, -9.875,
+                         sources="odometry"),
               TrackPoint(2, 2.333333, "nofix")]
     path = write_track_csv(tmp_path / "track.csv", points)
     lines = path.read_text().splitlines()
     assert lines[0] == ",".join(TRACK_COLUMNS)
-    assert lines[3] == "2,2.333333,,,,,nofix,0,0,,,,"
+    assert lines[1].endswith(",key-region+odometry")
+    assert lines[3] == "2,2.333333,,,,,nofix,0,0,,,,,"
     assert read_track_csv(path) == points
     assert [p.name for p in tmp_path.iterdir()] == ["track.csv"]  # no temporary left behind
 
@@ -116,6 +130,13 @@ def test_bad_track_csv_row_names_file_and_line(tmp_path, row, message):
     path.write_text("frame,time_s,lat,lon,alt_m,heading_deg,status,matches,inliers,error_m\n"
                     "0,0.0,,,,,nofix,0,0,\n" + row + "\n")
     with pytest.raises(InputError, match=rf"bad\.csv:3: .*{message}"):
+        read_track_csv(path)
+
+
+def test_track_csv_refuses_an_unknown_source(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("frame,time_s,status,sources\n0,0.0,nofix,\n1,1.0,coast,odometry+gps\n")
+    with pytest.raises(InputError, match=r"bad\.csv:3: sources 'odometry\+gps'"):
         read_track_csv(path)
 
 

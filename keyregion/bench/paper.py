@@ -88,7 +88,9 @@ def prepare(work: Path, plan: Plan, steps: Steps) -> Setup:
 
 
 def locate(flight: Path, setup: Setup, *options: str, index: Path | None = None) -> dict:
-    """kr-locate against the Flight Path #1 dictionary, scored against the flight's truth.
+    """kr-locate against the Flight Path #1 dictionary, scored against the flight's truth: the
+    paper's key-region mode unless `options` name another (the map is given for plots and
+    keypoint modes, which would make `fused` the default).
 
     A run with the same flight and options is not repeated (Table 3's key-region row at blur 0
     is Table 2's row at the default threshold): its summary is kept beside its track.
@@ -101,7 +103,7 @@ def locate(flight: Path, setup: Setup, *options: str, index: Path | None = None)
     out.parent.mkdir(exist_ok=True)
     summary = kr("kr-locate", str(flight), "--dictionary", str(setup.dictionary), "--map", str(setup.map),
                  "--index", str(index or setup.index), "-o", str(out), "--truth", str(flight / "truth.csv"),
-                 "--overwrite", *options)
+                 "--overwrite", *(() if "--mode" in options else ("--mode", "key-region")), *options)
     done.write_text(json.dumps(summary))
     return summary
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from ..datasets import default_data_root
 from .brighton import brighton_section
 from .columbus import columbus_localization
+from .crossline import brighton_keypoints, ilkeston_keypoints
 from .ilkeston import ilkeston_section
 from .runner import Steps
 from .satellite import satellite_pairs_section
@@ -106,7 +107,9 @@ CHECKS = [
     Check("aerial-cars", "aerial-cars", aerial_cars),
     Check("uas-columbus", "uas-columbus", uas_columbus),
     Check("ilkeston", "ilkeston", ilkeston_section),
+    Check("ilkeston-keypoints", "ilkeston", ilkeston_keypoints),
     Check("brighton-beach", "brighton-beach", brighton_section),
+    Check("brighton-beach-keypoints", "brighton-beach", brighton_keypoints),
     Check("uav-satellite-pairs", "uav-satellite-pairs", satellite_pairs_section),
 ]
 

@@ -13,11 +13,21 @@ from .config import LocateConfig
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer
 
 KEY_REGION = "key-region"
+FUSED = "fused"
+FUSED_FALLBACK = "sift"
+"""The keypoint engine of `fused` unless another is named: indexed, rotation invariant, and
+the fastest on a CPU (docs/BENCHMARKS.md, keypoint modes)."""
 
 
 def localizer_modes() -> tuple[str, ...]:
-    """`key-region`, then every keypoint engine a registrar can be made of."""
-    return (KEY_REGION, *sorted(registrar_engines()))
+    """`key-region`, `fused`, then every keypoint engine a registrar can be made of."""
+    return (KEY_REGION, FUSED, *sorted(registrar_engines()))
+
+
+def default_mode(dictionary: bool, ref_map: bool) -> str:
+    """`fused` where a dictionary and a map are both given (every source in one filter), else
+    `key-region` (which asks for the dictionary it lacks)."""
+    return FUSED if dictionary and ref_map else KEY_REGION
 
 
 def build_localizer(mode: str, camera: Intrinsics, *, dictionary: IdentityDictionary | None = None,
@@ -26,11 +36,16 @@ def build_localizer(mode: str, camera: Intrinsics, *, dictionary: IdentityDictio
                     engine_options: dict | None = None, backbone_weights: str | Path | None = None,
                     progress: bool = False) -> Localizer:
     """The localizer for `mode`: key-region against `dictionary` (with a keypoint `fallback`
-    engine against `ref_map` where too few cars are in view), or a keypoint engine against
-    `ref_map` (its map index saved at or read from `index`). `engine_options` are the engine's
-    flat options (e.g. ``{"weights": "loftr_outdoor.ckpt"}``). What is missing for the mode is
-    an InputError that names the option."""
-    if mode == KEY_REGION:
+    engine against `ref_map` where too few cars are in view; `fused` is that with
+    `FUSED_FALLBACK` unless another is named, the loop adding odometry), or a keypoint engine
+    against `ref_map` (its map index saved at or read from `index`). `engine_options` are the
+    engine's flat options (e.g. ``{"weights": "loftr_outdoor.ckpt"}``). What is missing for the
+    mode is an InputError that names the option."""
+    if mode == FUSED:
+        if dictionary is None or ref_map is None:
+            raise InputError("fused mode needs --dictionary DICT.json (made by kr-map) and --map MAP")
+        fallback = fallback or FUSED_FALLBACK
+    if mode in (KEY_REGION, FUSED):
         if dictionary is None:
             raise InputError("key-region mode needs --dictionary DICT.json (made by kr-map)")
         primary = KeyRegionLocalizer(dictionary, camera, config, None if backbone_weights is None

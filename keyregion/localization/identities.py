@@ -11,6 +11,9 @@ Two ways, one index:
 `match` over the whole dictionary (a cold start, or a frame without a prediction) searches
 `ViewSearch`: exact, a matrix product, up to `APPROXIMATE_FROM` views; beyond, faiss's inverted
 lists (keyregion[scale]). A search restricted to the identities in reach is always exact.
+
+A tile folder (keyregion/tiles.py) is searched through `RegionIndex`: the `IdentityIndex` of the
+tiles around the prior (all of them without one), rebuilt only when that set of tiles changes.
 """
 
 from __future__ import annotations
@@ -22,13 +25,14 @@ import numpy as np
 
 from ..dictionary import IdentityDictionary
 from ..errors import InputError
+from ..tiles import TiledDictionary
 from .config import LocateConfig
 
 
 @dataclass(frozen=True)
 class Match:
-    """A detection re-identified as a dictionary identity (by appearance, or `guided` by the
-    predicted position); `frames_ago` > 0: made in an earlier frame of a chain, `image_uv`
+    """A detection re-identified as a dictionary identity, by its id (by appearance, or `guided`
+    by the predicted position); `frames_ago` > 0: made in an earlier frame of a chain, `image_uv`
     carried into this frame's pixels (`chain.py`)."""
 
     detection: int
@@ -96,18 +100,21 @@ def _inverted_file(vectors: np.ndarray, seed: int):
 
 
 class IdentityIndex:
-    """A dictionary's encoded views (`vectors`, unit rows; `owners`, their identity) and its
-    identities' ground centres (`centers`, local metres of the dictionary's frame)."""
+    """A dictionary's encoded views (`vectors`, unit rows; `owners`, their identity's index) and its
+    identities' ground centres (`centers`, local metres of the dictionary's frame) and `ids`.
+    `region`: some tiles of a folder (`RegionIndex`), which may hold no views at all."""
 
-    def __init__(self, dictionary: IdentityDictionary, config: LocateConfig = LocateConfig()) -> None:
+    def __init__(self, dictionary: IdentityDictionary, config: LocateConfig = LocateConfig(),
+                 region: bool = False) -> None:
         self.config = config
         self.frame = dictionary.local_frame()
         self.vectors, self.owners = dictionary.descriptors()
-        if len(self.vectors) == 0:
+        if len(self.vectors) == 0 and not region:
             raise InputError("the dictionary has no encoded detections to match against")
         self.search = ViewSearch(self.vectors, seed=config.seed)
         lat, lon = dictionary.centers_latlon().T
-        self.centers = np.column_stack(self.frame.to_enu(lat, lon))
+        self.centers = np.column_stack(self.frame.to_enu(lat, lon)).reshape(-1, 2)
+        self.ids = np.array([i.id for i in dictionary.identities], np.int64)
         self.n_identities = len(dictionary.identities)
 
     @property
@@ -115,6 +122,8 @@ class IdentityIndex:
         """Settings under which most identities can never be matched (said before a flight runs for nothing):
         a sparse photo survey sees each car only once or twice, and 3 of 5 neighbours cannot agree; and a
         dictionary large enough for approximate search without faiss to do it."""
+        if len(self.vectors) == 0:
+            return []
         k = min(self.config.k, len(self.vectors))
         needed = math.ceil(self.config.prob_threshold * k - 1e-9)
         views = np.bincount(self.owners, minlength=self.n_identities)
@@ -179,3 +188,24 @@ class IdentityIndex:
             if ident not in best or value > best[ident][2]:
                 best[ident] = (q, 1.0 / len(near), value)
         return sorted((q, ident, p) for ident, (q, p, _) in best.items())
+
+
+class RegionIndex:
+    """The `IdentityIndex` of a tile folder's tiles within a radius of a point (all of them for
+    none), rebuilt only when that set of tiles changes; the folder keeps the tiles loaded."""
+
+    def __init__(self, tiles: TiledDictionary, config: LocateConfig = LocateConfig()) -> None:
+        if tiles.views == 0:
+            raise InputError(f"{tiles.path}: the dictionary has no encoded detections to match against")
+        self.tiles, self.config = tiles, config
+        self.tile_ids: list[str] | None = None
+        self.index: IdentityIndex | None = None
+        self.rebuilds = 0
+
+    def around(self, en: tuple[float, float] | None, radius_m: float | None) -> IdentityIndex:
+        """The index of every identity within `radius_m` of `en` (and of the rest of their tiles)."""
+        wanted = list(self.tiles.tiles) if en is None or radius_m is None else self.tiles.ids_near(en, radius_m)
+        if wanted != self.tile_ids:
+            self.index = IdentityIndex(self.tiles.region(wanted), self.config, region=True)
+            self.tile_ids, self.rebuilds = wanted, self.rebuilds + 1
+        return self.index

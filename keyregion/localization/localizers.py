@@ -27,12 +27,14 @@ from ..dictionary import IdentityDictionary
 from ..encoders import OmniModeler
 from ..errors import InputError
 from ..flight import TelemetryRow
+from ..fitting import Registration, frame_to_map_points
 from ..geo import LocalFrame, ReferenceMap
 from ..registration import Registrar, Tracker, camera_position
 from .chain import FrameChain
 from .config import LocateConfig
 from .focus import DescriptorMemory, detection_window, image_points
-from .identities import IdentityIndex, Match
+from ..tiles import TiledDictionary
+from .identities import IdentityIndex, Match, RegionIndex
 from .pose import Fix, predicted_ground, solve_ground_pose
 
 
@@ -49,11 +51,13 @@ class Prior:
 class Localizer(Protocol):
     """What the flight loop needs of a localizer. `frame` is the local frame its fixes are in;
     `needs_prior` says it cannot start without a `Prior` (a dense matcher has no index);
+    `source` names its fixes in the track (`tracks.SOURCES`);
     `focus` names the part of the frame worth detecting in (None: all of it);
     `locate` writes its stages' seconds into `times` when given one."""
 
     frame: LocalFrame
     needs_prior: bool
+    source: str
     warnings: list[str]
 
     def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> Window | None: ...
@@ -76,28 +80,31 @@ class _Stopwatch:
 
 
 class KeyRegionLocalizer:
-    """Localizes frames against one identity dictionary, with the dictionary's own encoder."""
+    """Localizes frames against one identity dictionary, with the dictionary's own encoder. A tile
+    folder's `index` is that of the tiles around each frame's prior (`_index_around`)."""
 
     needs_prior = False
+    source = "key-region"
 
-    def __init__(self, dictionary: IdentityDictionary, camera: Intrinsics, config: LocateConfig = LocateConfig(),
-                 backbone_weights: str | None = None) -> None:
+    def __init__(self, dictionary: IdentityDictionary | TiledDictionary, camera: Intrinsics,
+                 config: LocateConfig = LocateConfig(), backbone_weights: str | None = None) -> None:
         self.camera, self.config = camera, config
-        self.index = IdentityIndex(dictionary, config)
+        self.region = RegionIndex(dictionary, config) if isinstance(dictionary, TiledDictionary) else None
+        self.index = IdentityIndex(dictionary, config) if self.region is None else None
         self.chain = FrameChain(config.chain) if config.chain.frames > 1 else None
         self.encoder = OmniModeler.from_state(dictionary.encoder, backbone_weights)
         if self.encoder.output_dim != dictionary.descriptor_dim:
             raise InputError(f"{dictionary.path or 'dictionary'}: descriptor_dim {dictionary.descriptor_dim} is not the "
                              f"length of its encoder's descriptors ({self.encoder.output_dim}); the file is damaged: "
                              "map the flight again")
-        self.frame = self.index.frame
+        self.frame = dictionary.local_frame()
         # the mapping flight's height sizes the search around a prior when the barometer is silent
         self.mapping_height_m: float | None = dictionary.source.get("altitude_m")
         self.memory = DescriptorMemory(config.focus) if config.focus.reuse else None
 
     @property
     def warnings(self) -> list[str]:
-        return self.index.warnings
+        return self.index.warnings if self.index is not None else []
 
     def focus(self, row: TelemetryRow, prior: Prior | None, slicing: SliceConfig) -> Window | None:
         """The block of slices where the prior puts enough identities (`focus.detection_window`);
@@ -107,6 +114,7 @@ class KeyRegionLocalizer:
         if not cfg.window or self.chain is not None or prior is None or prior.heading_deg is None \
                 or prior.sigma_m > cfg.max_sigma_m or not row.alt_m or row.alt_m <= 0:
             return None
+        self._index_around(prior, row.alt_m)
         near = self._candidates(prior, row.alt_m)
         try:
             uv = image_points(cam, self.index.centers[near], row, prior.en, prior.heading_deg)
@@ -122,6 +130,7 @@ class KeyRegionLocalizer:
         with a heading also by position), and solve the pose; where that gives none, with the
         matches of the frames before it too (`chain`)."""
         cfg, clock = self.config, _Stopwatch(times)
+        self._index_around(prior, row.alt_m)
         ranked = sorted(detections, key=lambda d: -d.score)
         recalled = self._recall(ranked, row, prior)
         # cars already described first (no encoding), then the strongest new ones; kept in score order
@@ -156,7 +165,7 @@ class KeyRegionLocalizer:
         matched = self.index.match(descriptors, self._candidates(prior, row.alt_m))
         guided = self._guided(descriptors, dets, row, prior, matched)
         clock.lap("match")
-        return [Match(q, i, p, dets[q].center, tuple(self.index.centers[i]), g)
+        return [Match(q, int(self.index.ids[i]), p, dets[q].center, tuple(self.index.centers[i]), g)
                 for g, found in ((False, matched), (True, guided)) for q, i, p in found], descriptors
 
     def _recall(self, ranked: Sequence[Detection], row: TelemetryRow, prior: Prior | None) -> dict[int, int]:
@@ -202,14 +211,29 @@ class KeyRegionLocalizer:
         uv = np.array([d.center for d in dets])
         self.memory.remember(predicted_ground(self.camera, uv, row, (fix.e, fix.n), fix.heading_deg), descriptors)
 
-    def _candidates(self, prior: Prior | None, height_m: float | None) -> np.ndarray | None:
-        """Identities within the footprint around the prior, plus 3 sigma and `search_margin_m`
-        (all of them without a prior, or without any height to size the footprint by)."""
+    def _reach_m(self, prior: Prior | None, height_m: float | None) -> float | None:
+        """How far from the prior the identities in view may lie: the footprint's half diagonal, plus
+        3 sigma and `search_margin_m` (None without a prior, or without any height to size it by)."""
         h = height_m or self.mapping_height_m
         if prior is None or not h:
             return None
         footprint = h * math.hypot(self.camera.width / self.camera.fx, self.camera.height / self.camera.fy) / 2
-        return self.index.near(prior.en, footprint + 3 * prior.sigma_m + self.config.search_margin_m)
+        return footprint + 3 * prior.sigma_m + self.config.search_margin_m
+
+    def _candidates(self, prior: Prior | None, height_m: float | None) -> np.ndarray | None:
+        """Identities within reach of the prior (all of them without a reach)."""
+        reach = self._reach_m(prior, height_m)
+        return None if reach is None else self.index.near(prior.en, reach)
+
+    def _index_around(self, prior: Prior | None, height_m: float | None) -> None:
+        """A tile folder's tiles within reach of the prior and the guided matches' reach beyond it (the
+        cars' predicted points lie within the first), or all of them without a reach: then the
+        candidates and guided matches are those of the whole dictionary."""
+        if self.region is None:
+            return
+        reach = self._reach_m(prior, height_m)
+        self.index = self.region.around(None, None) if reach is None else \
+            self.region.around(prior.en, reach + self.config.guide_margin_m + 3 * prior.sigma_m)
 
     def _guided(self, descriptors: np.ndarray, dets: Sequence[Detection], row: TelemetryRow, prior: Prior | None,
                 matched: list[tuple[int, int, float]]) -> list[tuple[int, int, float]]:
@@ -231,6 +255,7 @@ class KeypointLocalizer:
     start at all."""
 
     warnings: list[str] = []
+    source = "keypoints"
 
     def __init__(self, ref_map: ReferenceMap, registrar: Registrar, camera: Intrinsics,
                  frame: LocalFrame | None = None) -> None:
@@ -257,7 +282,14 @@ class KeypointLocalizer:
         k = reg.inliers
         return Fix(True, "", float(e), float(n), cam.height_m, reg.rotation_deg % 360.0, matches=reg.matches,
                    inliers=k, residual_m=residual, model=reg.model, strength=round(k / (k + 30.0), 4),
-                   sigma_m=math.hypot(0.5, residual) * math.sqrt(30.0 / k))
+                   sigma_m=math.hypot(0.5, residual) * math.sqrt(30.0 / k), footprint_en=self._footprint(reg))
+
+    def _footprint(self, reg: Registration) -> tuple[tuple[float, float], ...]:
+        """The registered frame's corners on the ground, local metres (what a dashboard draws)."""
+        w, h = reg.frame_size
+        u, v = frame_to_map_points(reg, np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], float)).T
+        e, n = self.frame.to_enu(*self.ref_map.pixel_to_latlon(u, v))
+        return tuple((float(a), float(b)) for a, b in zip(e, n))
 
 
 class FallbackLocalizer:
@@ -266,7 +298,7 @@ class FallbackLocalizer:
 
     def __init__(self, primary: Localizer, fallback: Localizer) -> None:
         self.primary, self.fallback = primary, fallback
-        self.frame, self.needs_prior = primary.frame, primary.needs_prior
+        self.frame, self.needs_prior, self.source = primary.frame, primary.needs_prior, primary.source
 
     @property
     def warnings(self) -> list[str]:

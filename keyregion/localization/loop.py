@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from ..registration import COLD_START_HELP
 from ..tracks import TrackPoint
 from .localizers import Localizer, Prior
 from .pose import Fix
+
+if TYPE_CHECKING:
+    from ..odometry import VisualOdometry
 
 INIT_SIGMA_M = 50.0
 """1-sigma of a rough start position a person gives (`--init`): a guess from a map, not a fix."""
@@ -47,48 +51,66 @@ class FrameResult:
 
 def locate_flight(flight: Flight, localizer: Localizer, detections: Detections | None = None,
                   filter_config: FilterConfig | None = None, init_latlon: tuple[float, float] | None = None,
-                  progress: bool = True) -> Iterator[FrameResult]:
+                  progress: bool = True, odometry: VisualOdometry | None = None) -> Iterator[FrameResult]:
     """Localize every frame in order and filter the fixes (see the module docstring).
 
     `init_latlon`, a rough start position the user gives, is the prior until the first lock;
-    a localizer that `needs_prior` is refused without one (before any frame is read)."""
+    a localizer that `needs_prior` is refused without one (before any frame is read). With
+    `odometry`, each frame's motion since the last one is fused too (`--mode fused`)."""
     return locate_frames(_read_ahead(flight, flight.telemetry), localizer, detections, filter_config, init_latlon,
-                         progress, total=len(flight.telemetry))
+                         progress, total=len(flight.telemetry), odometry=odometry)
 
 
 def locate_frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Localizer,
                   detections: Detections | None = None, filter_config: FilterConfig | None = None,
                   init_latlon: tuple[float, float] | None = None, progress: bool = True,
-                  total: int | None = None) -> Iterator[FrameResult]:
+                  total: int | None = None, odometry: VisualOdometry | None = None) -> Iterator[FrameResult]:
     """`locate_flight` over any source of (telemetry row, frame) pairs in time order: a flight
     folder read ahead, or a live stream (`total` None: the progress bar counts up)."""
     if localizer.needs_prior and init_latlon is None:
         raise InputError(COLD_START_HELP)
     init = None if init_latlon is None else Prior(tuple(map(float, localizer.frame.to_enu(*init_latlon))), INIT_SIGMA_M)
-    return _frames(frames, localizer, detections, TrackFilter(filter_config), init, progress, total)
+    return _frames(frames, localizer, detections, TrackFilter(filter_config), init, progress, total, odometry)
 
 
 def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Localizer, detections: Detections | None,
-            track: TrackFilter, init: Prior | None, progress: bool, total: int | None) -> Iterator[FrameResult]:
+            track: TrackFilter, init: Prior | None, progress: bool, total: int | None,
+            odometry: VisualOdometry | None) -> Iterator[FrameResult]:
     bar = progress_bar(frames, desc="kr-locate", unit="frame", total=total, disable=not progress)
     locked, status, heading = 0, "nofix", None
     for row, image in bar:
+        start = time.perf_counter()
+        displacement = odometry.measure(image, row) if odometry is not None else None
+        odometry_s = time.perf_counter() - start
+        if odometry is not None and odometry.heading_deg is not None:
+            heading = odometry.heading_deg   # this frame's, turned on from the last one's
         near = track.predict(row.time_s) if status in ("lock", "coast") else None
         if near is not None:
             prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
         else:
             prior = init if locked == 0 else None
         fix, dets, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
+        if odometry is not None:
+            seconds["odometry"] = odometry_s
         start = time.perf_counter()
         measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
-        state = track.step(row.time_s, measurement)
+        state = track.step(row.time_s, measurement, displacement)
         seconds["filter"] = time.perf_counter() - start
+        if odometry is not None and state.accepted and math.isfinite(fix.heading_deg):
+            odometry.anchor(fix.heading_deg)
         point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
-                                     (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers)
+                                     (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers,
+                                     sources=_sources(localizer, fix, state))
         status, heading = point.status, point.heading_deg
         locked += status == "lock"
         bar.set_postfix(locked=locked)
         yield FrameResult(fix, point, seconds, tuple(dets), image)
+
+
+def _sources(localizer: Localizer, fix: Fix, state) -> str:
+    """What the filter took in this frame, '+'-joined: the fix's kind and/or "odometry"."""
+    kind = "keypoints" if fix.model.startswith("keypoints-") else localizer.source
+    return "+".join([kind] * state.accepted + ["odometry"] * state.moved)
 
 
 def _read_ahead(flight: Flight, rows: Iterable[TelemetryRow]) -> Iterator[tuple[TelemetryRow, np.ndarray]]:

@@ -32,11 +32,23 @@ from .identities import Match
 
 
 @dataclass(frozen=True)
+class PoseMatch:
+    """A match as the pose saw it, for a picture of the fix (`keyregion.dashboard`): the car's
+    image point, its identity's ground point (local metres) and whether the pose kept it."""
+
+    uv: tuple[float, float]
+    ground_en: tuple[float, float]
+    inlier: bool
+
+
+@dataclass(frozen=True)
 class Fix:
     """One frame's camera ground position (local metres), or why there is none.
 
     `strength` grows with inliers and falls with the residual; `sigma_m` is the 1-sigma the
-    Kalman filter takes as measurement noise; a `trusted` fix passes the filter's gate."""
+    Kalman filter takes as measurement noise; a `trusted` fix passes the filter's gate.
+    `pose_matches` and `footprint_en` (the frame's corners on the ground) say what the fix was
+    made from and what it saw, in a few numbers, for whoever draws it."""
 
     ok: bool
     reason: str = ""
@@ -52,6 +64,8 @@ class Fix:
     strength: float = 0.0
     sigma_m: float = math.nan
     trusted: bool = False
+    pose_matches: tuple[PoseMatch, ...] = ()
+    footprint_en: tuple[tuple[float, float], ...] = ()
 
 
 def rectified_offsets(camera: Intrinsics, uv: np.ndarray, roll_deg: float, pitch_deg: float) -> np.ndarray:
@@ -102,7 +116,24 @@ def solve_ground_pose(matches: Sequence[Match], camera: Intrinsics, row: Telemet
     # a fix guided matches helped make checks a prediction, so only appearance makes it trusted
     by_appearance = sum(not m.guided for m in matches)
     return replace(fix, **base, strength=strength, sigma_m=sigma,
-                   trusted=min(k, by_appearance) >= config.trusted_inliers)
+                   trusted=min(k, by_appearance) >= config.trusted_inliers,
+                   footprint_en=ground_footprint(camera, row, fix))
+
+
+def ground_footprint(camera: Intrinsics, row: TelemetryRow, fix: Fix) -> tuple[tuple[float, float], ...]:
+    """The frame's four corners on the ground (local metres) for a fix, at the logged attitude
+    and the fix's own height; none where a corner looks above the horizon."""
+    corners = np.array([[0.0, 0.0], [camera.width, 0.0], [camera.width, camera.height], [0.0, camera.height]])
+    try:
+        ground = predicted_ground(camera, corners, replace(row, alt_m=fix.height_m), (fix.e, fix.n), fix.heading_deg)
+    except InputError:
+        return ()
+    return tuple((float(e), float(n)) for e, n in ground)
+
+
+def _pose_matches(uv: np.ndarray, ground: np.ndarray, inliers: np.ndarray) -> tuple[PoseMatch, ...]:
+    return tuple(PoseMatch((float(p[0]), float(p[1])), (float(g[0]), float(g[1])), bool(k))
+                 for p, g, k in zip(uv, ground, inliers))
 
 
 def choose_pose(level: Fix | None, tilted: Fix | None) -> Fix | None:
@@ -131,7 +162,7 @@ def level_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: Tele
     pred = offsets[inliers] @ model[:, :2].T + model[:, 2]
     residual = float(np.sqrt(np.mean(np.sum((pred - ground[inliers]) ** 2, axis=1))))
     return Fix(True, "", float(model[0, 2]), float(model[1, 2]), scale, heading, inliers=int(inliers.sum()),
-               residual_m=residual, model="similarity")
+               residual_m=residual, model="similarity", pose_matches=_pose_matches(uv, ground, inliers))
 
 
 def tilted_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: TelemetryRow,
@@ -161,7 +192,8 @@ def tilted_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: Tel
     proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, None)
     px = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - uv[inliers]) ** 2, axis=1))))
     return Fix(True, "", float(centre[0]), float(centre[1]), float(centre[2]), heading,
-               inliers=int(inliers.sum()), residual_m=px * centre[2] / camera.fx, model="pnp")
+               inliers=int(inliers.sum()), residual_m=px * centre[2] / camera.fx, model="pnp",
+               pose_matches=_pose_matches(uv, ground, inliers))
 
 
 def implausible(height_m: float, heading_deg: float, row: TelemetryRow, inliers: int,

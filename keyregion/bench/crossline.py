@@ -1,0 +1,165 @@
+"""Cross-line keypoint localization against a mosaic of the flight's own other lines: the first
+end-to-end keypoint benchmark on real imagery (issue #14), run by `kr-eval real`:
+
+    kr-eval real OUT --only ilkeston-keypoints,brighton-beach-keypoints
+
+No real flight here comes with a reference map, so one is made the way a user without one
+would make it (README, `kr-mosaic`):
+
+1. `kr-import photos DATA FLIGHT --max-width N` (as the key-region checks import it);
+2. per split, the other flight lines mosaicked (`keyregion.mosaic`) from their **telemetry**
+   georeferencing, self-calibrated from overlapping photos: the mapping lines' EXIF GPS is
+   used, as a mapping flight may (no GPS-free way to place them exists without a map);
+3. the split's line localized in keypoint mode against that mosaic by each engine, through
+   `build_localizer` / `locate_flight` as kr-locate runs it, its lat/lon blanked (height and
+   heading kept) and cold-started over the whole mosaic: it never sees its own GPS;
+4. scored afterwards against its EXIF GPS (`flights.py`: lock rate, median / p90 error, wrong
+   locks over `WRONG_LOCK_M` counted apart) and timed per frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..calibration import CalibrationConfig
+from ..flight import Flight, TruthRow
+from ..geo import ReferenceMap
+from ..georeference import flight_georeferencer
+from ..localization import build_localizer, locate_flight
+from ..mosaic import MosaicConfig, build_mosaic, georeference_frames
+from ..plots import plot_track, save_png
+from ..tracks import TrackPoint, with_errors
+from .flights import (WRONG_LOCK_M, Score, Split, cross_line_splits, exif_max_width, flight_photo_lines,
+                      import_flight, line_summary, photo_names, score_track, sub_flight)
+from .ilkeston import MAX_WIDTH as ILKESTON_WIDTH
+from .tables import Column, Table
+
+ENGINES = ("sift", "xfeat", "lightglue")
+
+
+@dataclass
+class EngineRun:
+    """One engine on one split: the scored track, its seconds per frame and its picture."""
+
+    engine: str
+    split: Split
+    points: list[TrackPoint]
+    seconds_per_frame: float
+    index_s: float
+    png: Path
+
+    @property
+    def score(self) -> Score:
+        return score_track(self.points)
+
+
+def line_mosaic(flight: Flight, frames: list[int], out: Path,
+                config: MosaicConfig = MosaicConfig()) -> tuple[Path, dict]:
+    """The mosaic GeoTIFF of some of `flight`'s frames, placed from their telemetry (self-calibrated),
+    and its preview PNG beside it; with the mosaic's summary."""
+    lines = Flight.open(sub_flight(flight, frames, out.with_suffix("")))
+    georef = flight_georeferencer("telemetry", lines, calibrate=CalibrationConfig())
+    mosaic = build_mosaic(lines, georeference_frames(lines, georef), georef.frame, config)
+    path = mosaic.write(out, config.jpeg_quality)
+    save_png(out.with_suffix(".png"), mosaic.preview())
+    return path, mosaic.summary()
+
+
+def truth_of(flight: Flight, frames: Sequence[int]) -> list[TruthRow]:
+    """The logged (EXIF) GPS of `frames`: the truth, read only after localizing."""
+    return [TruthRow(r.frame, r.time_s, r.lat, r.lon, r.alt_m, r.heading_deg) for r in flight.telemetry
+            if r.frame in frames]
+
+
+def locate_line(engine: str, target: Path, ref_map: ReferenceMap, truth: list[TruthRow], png: Path,
+                split: Split) -> EngineRun:
+    """Localize a GPS-blanked line against `ref_map` with one keypoint engine, as kr-locate does."""
+    flight = Flight.open(target)
+    start = time.perf_counter()
+    localizer = build_localizer(engine, flight.camera, ref_map=ref_map)
+    index_s = time.perf_counter() - start
+    start = time.perf_counter()
+    points = [r.point for r in locate_flight(flight, localizer, progress=False)]
+    per_frame = (time.perf_counter() - start) / max(len(points), 1)
+    points = with_errors(points, truth)
+    plot_track(png, points, truth, ref_map)
+    return EngineRun(engine, split, points, per_frame, index_s, png)
+
+
+COLUMNS = [Column("engine"), Column("mosaic lines"), Column("localized line"), Column("frames"),
+           Column("lock rate", ".0%"), Column(f"wrong locks (> {WRONG_LOCK_M:g} m) / locks"),
+           Column("median error m", ".2f"), Column("p90 error m", ".2f"), Column("s / frame", ".2f"),
+           Column("map index s", ".1f")]
+
+
+def engine_rows(runs: Sequence[EngineRun]) -> list[list]:
+    """A row per engine and split, then each engine's frames of every split pooled."""
+    rows = []
+    for engine in dict.fromkeys(r.engine for r in runs):
+        mine = [r for r in runs if r.engine == engine]
+        for r in mine:
+            s = r.score
+            rows.append([engine, " + ".join(map(str, r.split.mapped)), str(r.split.target), s.frames, s.lock_rate,
+                         f"{s.wrong_locks} / {s.locked}", s.median_m, s.p90_m, r.seconds_per_frame, r.index_s])
+        if len(mine) > 1:
+            s = score_track([p for r in mine for p in r.points])
+            frames = sum(len(r.points) for r in mine)
+            rows.append([engine, "all splits", ", ".join(str(r.split.target) for r in mine), s.frames, s.lock_rate,
+                         f"{s.wrong_locks} / {s.locked}", s.median_m, s.p90_m,
+                         sum(r.seconds_per_frame * len(r.points) for r in mine) / frames, None])
+    return rows
+
+
+def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence[str] = ENGINES,
+                        targets: Sequence[int] | None = None,
+                        notes: Sequence[str] = ()) -> tuple[Table, list[EngineRun]]:
+    """Each target line (default: every line of at least two photos) localized by every engine against a
+    mosaic of all the other lines; the table and the runs (tracks, pictures under `work`)."""
+    work.mkdir(parents=True, exist_ok=True)
+    lines = flight_photo_lines(flight)
+    runs, mosaics = [], []
+    for split in cross_line_splits(lines, targets):
+        mapped = [f for line in split.mapped for f in lines[line]]
+        path, summary = line_mosaic(flight, mapped, work / f"{split.tag}_mosaic.tif")
+        mosaics.append(f"lines {' + '.join(map(str, split.mapped))}: {summary['placed_frames']}/{summary['frames']} "
+                       f"photos, {summary['width']}×{summary['height']} px at {summary['gsd_m']} m/px "
+                       f"({summary['crs']})")
+        target = sub_flight(flight, list(lines[split.target]), work / f"{split.tag}_loc", gps=False)
+        truth = truth_of(flight, lines[split.target])
+        ref_map = ReferenceMap.open(path)
+        runs += [locate_line(engine, target, ref_map, truth, work / f"{split.tag}_{engine}_track.png", split)
+                 for engine in engines]
+    c = flight.camera
+    protocol = ("Per split: the other lines mosaicked by `kr-mosaic MAPLINES --georef telemetry` (self-calibrated; "
+                "**the mapping lines' EXIF GPS places them**, as a mapping flight's GPS may), then the line localized "
+                "by `kr-locate LINE --mode ENGINE --map MOSAIC.tif` with its lat/lon blanked (height and heading "
+                "kept), cold-started over the whole mosaic, scored afterwards against its EXIF GPS (consumer GNSS, "
+                "a few metres: errors below ~2 m are GPS-limited). Errors over the frames with a position (lock or "
+                f"coast); a wrong lock is a locked frame more than {WRONG_LOCK_M:g} m off. s / frame: wall time of "
+                "the localization loop over the line's frames on this machine (shared, so an upper bound), the map "
+                "index built before it and timed apart.")
+    table = Table(f"{name.replace('-', '_')}_keypoints", f"Real flight: {name}, keypoint localization against a "
+                  "mosaic of its other lines", f"kr-eval real OUT --only {name}-keypoints", list(COLUMNS),
+                  engine_rows(runs),
+                  notes=[f"Frames {c.width}×{c.height} px. " + line_summary(lines, photo_names(flight)), *notes,
+                         "Mosaics: " + "; ".join(mosaics) + ".", protocol])
+    return table, runs
+
+
+def ilkeston_keypoints(data: Path, work: Path) -> list:
+    """The ilkeston lines, each localized by every keypoint engine against a mosaic of the others."""
+    flight = import_flight(data, work / "flight", ILKESTON_WIDTH)
+    table, _ = keypoint_cross_line("ilkeston", flight, work, notes=[
+        f"Photos imported at `--max-width {ILKESTON_WIDTH}`; line 2 (one photo) is only ever mosaicked."])
+    return [table]
+
+
+def brighton_keypoints(data: Path, work: Path) -> list:
+    """The brighton-beach lines, each localized by every keypoint engine against a mosaic of the others."""
+    width, how = exif_max_width(data)
+    flight = import_flight(data, work / "flight", width)
+    table, _ = keypoint_cross_line("brighton-beach", flight, work, notes=[f"Import width from the EXIF: {how}."])
+    return [table]
