@@ -707,11 +707,69 @@ def fusion_section(work: Path) -> list[str]:
     return lines + [""]
 
 
+def scale_section(work: Path) -> list[str]:
+    """#17 so far: the dictionary on disk and loaded, tiles against one file, k-NN by size, kr-map on 1 and 2 Dask workers."""
+    from keyregion.bench.knn import compare
+    from keyregion.dictionary import IdentityDictionary
+
+    setup, dictionary, index = paper_setup(work), fp1_dictionary(work), work / "map_index.npz"
+    ref_map, v1 = setup / "world" / "map.tif", work / "fp1_v1.json"
+    kr("kr-dict", "convert", str(dictionary), "-o", str(v1), "--format-version", "1", quiet=False)
+    lines = ["## Scale: dictionary size, tiles, k-NN, kr-map on Dask (#17 so far)", "",
+             f"Machine: {machine()}. The Flight Path #1 dictionary (kr-map's defaults) unless said.", "",
+             "| dictionary | identities | bytes on disk | per identity | load (median of 3) |", "|---|---|---|---|---|"]
+    for label, path in (("format 1 (descriptors as JSON text)", v1), ("format 2 (float16 + zlib, the default)",
+                                                                       dictionary)):
+        loads = []
+        for _ in range(3):
+            start = time.perf_counter()
+            d = IdentityDictionary.load(path)
+            loads.append(time.perf_counter() - start)
+        size = path.stat().st_size
+        lines.append(f"| {label} | {len(d.identities)} | {size:,} | {size / len(d.identities) / 1e3:.1f} kB | "
+                     f"{1000 * float(np.median(loads)):.0f} ms |")
+    tiles = work / "tiles"
+    kr("kr-dict", "tile", str(dictionary), "-o", str(tiles), "--cell-m", "100", quiet=False)
+    lines += ["", "kr-locate on Flight Path #2 (300 ft, key-region mode) from the one file and from 100 m tiles "
+              "(`kr-dict tile fp1.json -o tiles --cell-m 100`; kr-locate keeps the tiles around its estimate):", "",
+              "| dictionary | tiles | lock rate | mean error | frames/s | track |", "|---|---|---|---|---|---|"]
+    tracks = {}
+    for label, path in (("one file", dictionary), ("100 m tiles", tiles)):
+        tracks[label] = work / f"scale_{label.split()[0]}.csv"
+        t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(path), "--mode", "key-region",
+               "-o", str(tracks[label]), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
+        count = len(json.loads((tiles / "manifest.json").read_text())["tiles"]) if path == tiles else "–"
+        same = "" if label == "one file" else \
+            ("byte-identical" if tracks[label].read_bytes() == tracks["one file"].read_bytes() else "differs")
+        lines.append(f"| {label} | {count} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | {t['fps']:.2f} | {same} |")
+    real, _ = IdentityDictionary.load(dictionary).descriptors()
+    rows = [compare(real, n) for n in (1_000, 10_000, 100_000)]
+    keys = list(rows[0])
+    lines += ["", "k-NN over simulated views (`python -m keyregion.bench.knn fp1.json`: each identity perturbs one "
+              "real view, 4 views each; exact search against faiss's inverted lists). 10⁶ identities (4·10⁶ "
+              f"views of {real.shape[1]} floats) was not run on this 24 GB machine.", "",
+              "| " + " | ".join(keys) + " |", "|---" * len(keys) + "|",
+              *("| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows)]
+    lines += ["", "kr-map on Dask: Flight Path #1 with the dictionary's own encoder (`kr-map fp1_300ft --map "
+              "world/map.tif --index map_index.npz --encoder-from fp1.json --workers W`), a LocalCluster of W "
+              "single-thread processes:", "", "| workers | seconds | frames/s | identities | speed-up |",
+              "|---|---|---|---|---|"]
+    base = None
+    for workers in (1, 2):
+        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "--encoder-from",
+               str(dictionary), "--workers", str(workers), "-o", str(work / f"dask{workers}.json"))
+        base = base or m["seconds"]
+        lines.append(f"| {workers} | {m['seconds']:.1f} | {m['frames'] / m['seconds']:.2f} | {m['identities']} | "
+                     f"{base / m['seconds']:.2f}× |")
+    return lines + [""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
-            "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section}
+            "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section,
+            "scale": scale_section}
 
 
 def main(target: str, only: list[str]) -> None:

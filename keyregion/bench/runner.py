@@ -27,10 +27,11 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, Python {platform.python_version()}, {platform.system()}"
 
 
-def kr(*args: str) -> dict:
-    """Run a console script with --json and return its summary (a failure names the command and its error)."""
+def kr(*args: str, quiet: bool = True) -> dict:
+    """Run a console script with --json (and -q, for the commands that have a progress bar to
+    silence) and return its summary (a failure names the command and its error)."""
     exe = Path(sys.executable).with_name(args[0])
-    done = subprocess.run([str(exe), *args[1:], "--json", "-q"], capture_output=True, text=True)
+    done = subprocess.run([str(exe), *args[1:], "--json", *(["-q"] if quiet else [])], capture_output=True, text=True)
     if done.returncode:
         tail = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
         raise RuntimeError(f"{' '.join(args)} exited {done.returncode}: {tail}")
