@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from keyregion.interrupts import Interrupted, exit_on_signals, raised_as_exceptions
+from keyregion.interrupts import STDERR, Interrupted, exit_on_signals, raised_as_exceptions
 
 
 @contextmanager
@@ -28,7 +28,8 @@ def ending_on_signals(prog: str) -> Iterator[None]:
             yield
         except Interrupted as exc:
             after_bar = "\n" if sys.stderr.isatty() else ""  # a terminal's progress bar (and ^C) has no newline
-            print(f"{after_bar}{prog}: {exc}", file=sys.stderr, flush=True)
+            with STDERR:   # not while a frame decoder has stderr redirected
+                print(f"{after_bar}{prog}: {exc}", file=sys.stderr, flush=True)
             raise SystemExit(exc.exit_code) from None
 
 

@@ -16,6 +16,7 @@ from keyregion import progress
 from keyregion.detection import DETECTORS, DetectorSpec, SliceConfig
 from keyregion.detection.sliced import MATCH_METRICS, POSTPROCESS_TYPES
 from keyregion.errors import InputError
+from keyregion.interrupts import STDERR
 from keyregion.text import printable
 
 from . import ending_on_signals
@@ -82,24 +83,29 @@ def _run(command: click.Command, prog: str, argv: Sequence[str] | None) -> None:
         code = command.main(args=list(argv) if argv is not None else None, prog_name=prog, standalone_mode=False)
     except click.exceptions.Abort as exc:  # click's word for a KeyboardInterrupt (or EOF at a prompt)
         interrupted = isinstance(exc.__context__, KeyboardInterrupt)
-        click.echo(f"{prog}: {'interrupted' if interrupted else 'aborted'}", err=True)
+        _say(f"{prog}: {'interrupted' if interrupted else 'aborted'}")
         sys.exit(130 if interrupted else 1)
     except click.ClickException as exc:
-        click.echo(f"{prog}: error: {printable(exc.format_message())} (see {prog} --help)", err=True)
+        _say(f"{prog}: error: {printable(exc.format_message())} (see {prog} --help)")
         sys.exit(exc.exit_code)
     except InputError as exc:
-        click.echo(f"{prog}: error: {exc}", err=True)
+        _say(f"{prog}: error: {exc}")
         sys.exit(2)
     except KeyboardInterrupt:
-        click.echo(f"{prog}: interrupted", err=True)
+        _say(f"{prog}: interrupted")
         sys.exit(130)
     except Exception as exc:  # a failure of ours, not of the input: say so, keep it to one line
         if os.environ.get("KEYREGION_DEBUG"):
             traceback.print_exc()
-        click.echo(f"{prog}: failed: {type(exc).__name__}: {printable(exc)} (set KEYREGION_DEBUG=1 for a traceback)",
-                   err=True)
+        _say(f"{prog}: failed: {type(exc).__name__}: {printable(exc)} (set KEYREGION_DEBUG=1 for a traceback)")
         sys.exit(1)
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _say(line: str) -> None:
+    """A command's last line on stderr, never while a frame decoder has it redirected (`STDERR`)."""
+    with STDERR:
+        click.echo(line, err=True)
 
 
 def report(summary: dict, as_json: bool, lines: Sequence[str] = ()) -> None:

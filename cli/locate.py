@@ -193,6 +193,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
     identities = dictionary.centers_latlon() if dictionary is not None else None
     with atomic_files(list(outputs.values()), overwrite) as stage:  # the dashboard is written as frames come
         with contextlib.ExitStack() as stack:
+            stack.enter_context(contextlib.closing(frames))   # its progress bar ends before any error line is printed
             bridge = stack.enter_context(MavlinkBridge(mavlink_url, mavlink_config)) if mavlink_url else None
             if live_input:
                 stack.enter_context(live_input)

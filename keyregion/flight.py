@@ -37,6 +37,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .errors import InputError
+from .interrupts import STDERR
 from .fileio import read_csv_rows, read_json
 
 TELEMETRY_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "roll_deg", "pitch_deg")
@@ -339,17 +340,18 @@ def decoder_messages() -> Iterator[list[str]]:
     _sink.truncate()
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    if sys.stderr is not None:
-        sys.stderr.flush()
-    os.dup2(_sink.fileno(), 2)
-    try:
-        yield lines
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        cv2.utils.logging.setLogLevel(level)
-        _sink.seek(0)
-        lines.extend(line for line in _sink.read().decode(errors="replace").splitlines() if line.strip())
+    with STDERR:   # a line another thread prints meanwhile waits for the decode instead of vanishing
+        if sys.stderr is not None:
+            sys.stderr.flush()
+        os.dup2(_sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            cv2.utils.logging.setLogLevel(level)
+            _sink.seek(0)
+            lines.extend(line for line in _sink.read().decode(errors="replace").splitlines() if line.strip())
 
 
 _sink: IO[bytes] | None = None

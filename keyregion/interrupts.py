@@ -17,6 +17,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+STDERR = threading.RLock()
+"""Held while file descriptor 2 is redirected (`flight.decoder_messages`, in whichever thread
+decodes) and while a command's last line is printed, so that line never goes into the redirect."""
 _WORDS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hung up"}
 
 
