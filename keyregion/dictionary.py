@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from shapely.geometry import MultiPoint, Point, Polygon
 
 from .errors import InputError
-from .fileio import atomic_open
+from .fileio import atomic_open, read_untrusted
 from .formats import ENCODER_FORMAT, ENCODER_VERSION
 from .geo import LocalFrame
 from .text import loads_json
@@ -214,15 +214,7 @@ class IdentityDictionary:
     def load(cls, path: str | Path) -> IdentityDictionary:
         """Read a dictionary file as JSON data (never pickle); any problem is one DictionaryError line."""
         path = Path(path)
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise DictionaryError(f"{path}: no such file") from None
-        except IsADirectoryError:
-            raise DictionaryError(f"{path}: is a folder, expected an identity dictionary .json file") from None
-        except OSError as exc:
-            raise DictionaryError(f"{path}: cannot read ({exc.strerror})") from None
-        return cls.from_bytes(data, path)
+        return cls.from_bytes(read_untrusted(path, DictionaryError, "an identity dictionary .json file"), path)
 
     @classmethod
     def from_bytes(cls, data: bytes, path: str | Path, encoder: dict | None = None) -> IdentityDictionary:

@@ -366,17 +366,22 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def read_json(path: str | Path, error: type[InputError] = InputError) -> Any:
-    """An untrusted JSON file's document (see `parse_json`), or one `error` line naming it."""
+def read_untrusted(path: str | Path, error: type[InputError] = InputError, expected: str = "a JSON file") -> bytes:
+    """An input file's bytes, or one `error` line naming it: missing, a folder (not `expected`),
+    or unreadable."""
     try:
-        data = Path(path).read_bytes()
+        return Path(path).read_bytes()
     except FileNotFoundError:
-        raise error(f"{path}: not found") from None
+        raise error(f"{path}: no such file") from None
     except IsADirectoryError:
-        raise error(f"{path}: is a folder, not a JSON file") from None
+        raise error(f"{path}: is a folder, expected {expected}") from None
     except OSError as exc:
         raise error(f"{path}: cannot be read ({exc.strerror})") from None
-    return parse_json(data, path, error)
+
+
+def read_json(path: str | Path, error: type[InputError] = InputError) -> Any:
+    """An untrusted JSON file's document (see `parse_json`), or one `error` line naming it."""
+    return parse_json(read_untrusted(path, error), path, error)
 
 
 def read_csv_rows(path: Path, required_columns: Sequence[str], expected: Sequence[str], *,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -63,17 +63,29 @@ def raised_as_exceptions(prog: str) -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {s: signal.getsignal(s) for s in SIGNALS}
     _prog, _pending, _raised = prog, None, False
-    for s, handler in previous.items():
-        if handler is not signal.SIG_IGN:
-            signal.signal(s, _handle)
-    try:
+    with handled_by(_handle):
         yield
+
+
+@contextmanager
+def handled_by(handler: Callable[[int, object], None]) -> Iterator[Callable[[], None]]:
+    """Each of SIGNALS that is not ignored goes to `handler` within the block (main thread only);
+    the previous handlers come back after it, or earlier when the `restore` it yields is called."""
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
+
+    def restore() -> None:
+        for s, before in previous.items():
+            if before is not None:  # None: set outside Python, cannot be put back
+                signal.signal(s, before)
+
+    for s, before in previous.items():
+        if before is not signal.SIG_IGN:
+            signal.signal(s, handler)
+    try:
+        yield restore
     finally:
-        for s, handler in previous.items():
-            if handler is not None:  # None: set outside Python, cannot be put back
-                signal.signal(s, handler)
+        restore()
 
 
 def exit_on_signals(prog: str) -> None:

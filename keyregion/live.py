@@ -24,6 +24,7 @@ import math
 import signal
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from .camera import Intrinsics
 from .errors import InputError
 from .fileio import read_json
 from .flight import TelemetryRow, decoder_messages
-from .interrupts import SIGNALS, Interrupted
+from .interrupts import Interrupted, handled_by
 from .mavlink import connect as mavlink_connect, parse_url
 
 Clock = Callable[[], float]
@@ -112,7 +113,7 @@ def open_capture(source: str) -> tuple[cv2.VideoCapture, str]:
     return capture, kind
 
 
-class _Worker:
+class _Worker(ABC):
     """A daemon thread that runs `_run` until `close()`, as a context manager; `close` then
     frees what the thread read from (`_release`)."""
 
@@ -139,11 +140,13 @@ class _Worker:
             self._thread.join(timeout=self._join_s)
         self._release()
 
+    @abstractmethod
     def _run(self) -> None:
-        raise NotImplementedError
+        """The thread's loop, until `_stop` is set."""
 
+    @abstractmethod
     def _release(self) -> None:
-        raise NotImplementedError
+        """Free the source the thread read from."""
 
 
 class FrameGrabber(_Worker):
@@ -523,22 +526,11 @@ def _signals_stop(stop: Callable[[], None], caught: list[int]) -> Iterator[None]
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {s: signal.getsignal(s) for s in SIGNALS}
-
-    def restore() -> None:
-        for s, handler in previous.items():
-            if handler is not None:   # None: set outside Python, cannot be put back
-                signal.signal(s, handler)
 
     def handle(signum: int, _frame) -> None:
         caught.append(signum)
         restore()
         stop()
 
-    for s, handler in previous.items():
-        if handler is not signal.SIG_IGN:
-            signal.signal(s, handle)
-    try:
+    with handled_by(handle) as restore:
         yield
-    finally:
-        restore()
