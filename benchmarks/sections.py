@@ -10,10 +10,12 @@ from `keyregion.bench`, as `kr-eval` runs them.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -514,58 +516,85 @@ class _BusyCore:
 
 
 def speed_section(work: Path) -> list[str]:
-    """kr-locate and kr-map per stage: the code path before #15 and today's in the same run, quiet and with a core busy."""
-    import contextlib
+    """kr-map and kr-locate per stage: an earlier commit's code and today's in the same run on the same machine,
+    quiet and with a core busy. The earlier code is a checkout with its own .venv, named by
+    $KEYREGION_BENCH_BASELINE (`git worktree add ../baseline COMMIT`, then its `make venv`); without
+    it only today's rows are measured."""
     import os
+    import subprocess
+    import sys
 
     from keyregion.localization import localizer_modes
 
     setup = paper_setup(work)
-    ref_map, dictionary = setup / "world" / "map.tif", fp1_dictionary(work)
-    paths = {"before": ("torch", ["--no-focus"]), "now": ("onnx", [])}
-    rows = []
+    ref_map, flights = setup / "world" / "map.tif", ("fp2_300ft", "fp2_200ft")
+    paths = {"now": Path(sys.executable).parent}
+    baseline = os.environ.get("KEYREGION_BENCH_BASELINE")
+    if baseline:
+        commit = subprocess.run(["git", "-C", baseline, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True).stdout.strip()
+        paths = {f"before: {commit}": Path(baseline) / ".venv" / "bin", **paths}
+    rows, dictionaries = [], {}
 
-    def locate(flight: str, *options: str, runtime: str = "onnx", busy: bool = False) -> dict:
-        os.environ["KEYREGION_RUNTIME"] = runtime
-        with _BusyCore() if busy else contextlib.nullcontext():
+    def locate(flight: str, *options: str, scripts: Path, busy: bool = False, env: dict | None = None) -> dict:
+        with _BusyCore() if busy else contextlib.nullcontext(), _environment(env or {}):
             return kr("kr-locate", str(setup / flight), *options, "-o", str(work / f"speed_{flight}.csv"),
-                      "--truth", str(setup / flight / "truth.csv"), "--overwrite")
+                      "--truth", str(setup / flight / "truth.csv"), "--overwrite", scripts=scripts)
 
-    for flight in ("fp2_300ft", "fp2_200ft"):
-        for path, (runtime, options) in paths.items():
+    for i, (path, scripts) in enumerate(paths.items()):
+        dictionaries[path] = work / f"speed_fp1_{i}.json"
+        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
+               "-o", str(dictionaries[path]), "--overwrite", scripts=scripts)
+        rows.append(f"| kr-map, 172 frames | {path} | quiet | " + ", ".join(f"{k} {v:.1f} s" for k, v in
+                    m["stage_seconds"].items()) + f" | {m['fps']:.2f} | {m['identities']} identities |")
+    variants = [(path, scripts, {}) for path, scripts in paths.items()]
+    variants.append(("now, float32 encoder", paths["now"], {"KEYREGION_PRECISION": "float32"}))
+    for flight in flights:
+        for path, scripts, env in variants:
             for busy in (False, True):
-                t = locate(flight, "--dictionary", str(dictionary), *options, runtime=runtime, busy=busy)
+                dictionary = dictionaries[path if path in dictionaries else "now"]
+                t = locate(flight, "--dictionary", str(dictionary), scripts=scripts, busy=busy, env=env)
                 st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
-                rows.append(f"| kr-locate key-region, {flight[4:7]} ft | {path}: {runtime} encoder"
-                            f"{', whole frame' if options else ', focus'} | {'one busy' if busy else 'quiet'} | "
+                rows.append(f"| kr-locate key-region, {flight[4:7]} ft | {path} | {'one busy' if busy else 'quiet'} | "
                             f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f} | "
                             f"{t['fps']:.2f} | {t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
     for engine in [m for m in ("sift", "xfeat", "lightglue") if m in localizer_modes()]:
-        for busy in (False, True):
-            t = locate("fp2_300ft", "--mode", engine, "--map", str(ref_map), busy=busy)
+        for busy in (False, True) if engine != "lightglue" else (False,):
+            t = locate("fp2_300ft", "--mode", engine, "--map", str(ref_map), scripts=paths["now"], busy=busy)
             rows.append(f"| kr-locate --mode {engine}, 300 ft | now | {'one busy' if busy else 'quiet'} | register "
                         f"{1000 * t['stage_seconds']['register']:.0f} | {t['fps']:.2f} | "
                         f"{t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
-    for path, (runtime, _) in paths.items():
-        os.environ["KEYREGION_RUNTIME"] = runtime
-        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
-               "-o", str(work / f"speed_{runtime}.json"), "--overwrite")
-        st = m["stage_seconds"]
-        rows.append(f"| kr-map, 172 frames | {path}: {runtime} encoder | quiet | "
-                    + ", ".join(f"{k} {v:.1f} s" for k, v in st.items()) + f" | {m['fps']:.2f} | {m['identities']} identities |")
-    os.environ.pop("KEYREGION_RUNTIME")
     return ["## Speed: per stage, the code path before #15 and today's (same run, same machine)", "",
-            f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720). *before*: `KEYREGION_RUNTIME=torch "
-            "kr-locate --no-focus` (the torch encoder; every frame detected whole, every car encoded); *now*: the "
-            "defaults (ONNX Runtime encoder in float32; once locked, detection only in the block of slices where the "
-            "filter puts 20 identities, and the descriptors of cars seen in the last frame kept, two of them "
-            "re-encoded as a check: `keyregion/localization/focus.py`). \"One busy\": a process spinning on one of "
-            "the cores throughout. kr-locate: median ms per frame, detect / encode / match / pose; kr-map: seconds "
-            "per stage over the flight.", "",
+            f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720); each code path maps Flight Path #1 "
+            "with its own kr-map and localizes Flight Path #2 against that dictionary. *now*: the defaults (the "
+            "encoder's backbone in ONNX Runtime int8 over activation ranges measured when the dictionary was "
+            "fitted, `keyregion/encoders/runtime.py`; BLAS and torch on one thread in the per-frame loops, "
+            "`keyregion/threads.py`; once locked, detection only in the block of slices where the filter puts 20 "
+            "identities and the descriptors of cars seen in the last frame kept, two re-encoded as a check, "
+            "`keyregion/localization/focus.py`). *now, float32 encoder*: `KEYREGION_PRECISION=float32`, today's "
+            "dictionary. \"One busy\": a process spinning on one of the cores throughout. kr-locate: median ms "
+            "per frame, detect / encode / match / pose; kr-map: seconds per stage over the flight.", "",
             "| command | code path | other load | per stage | frames/s | accuracy (lock, mean error) |",
             "|---|---|---|---|---|---|", *rows,
             "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s, "
             "SIFT tracking ≥ 8 frames/s, XFeat ≥ 5.", ""]
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """These environment variables set for the commands run inside, the old values back after."""
+    import os
+
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 ENDURANCE_FRAMES = 3600   # one hour at the simulator's default 1 frame/s

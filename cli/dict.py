@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from keyregion.dictionary import VERSION, DictionaryError, IdentityDictionary
+from keyregion.dictionary import VERSION, VERSIONS, DictionaryError, IdentityDictionary
 from keyregion.dictionary import merge as merge_dictionaries
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
@@ -132,9 +132,11 @@ def merge(first, second, output, distance_m, overwrite, as_json) -> None:
 @kr_dict.command()
 @_dict_argument
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Dictionary to write.")
-@click.option("--format-version", "version", type=click.IntRange(1, VERSION), default=VERSION, show_default=True,
-              help=f"{VERSION}: descriptors as float16 (compact); 1: as decimal text, for keyregion releases that "
-                   "read only version 1.")
+@click.option("--format-version", "version", type=click.IntRange(1, VERSIONS[-1]), default=VERSION,
+              show_default=True,
+              help="2: descriptors as float16; 3: product-quantized (a byte per 4 numbers and a ~0.5 MB codebook: the "
+                   "smaller beyond a few thousand identities); 1: as decimal text, for keyregion releases that read "
+                   "only version 1.")
 @overwrite_option
 @json_option
 def convert(path, output, version, overwrite, as_json) -> None:

@@ -7,7 +7,11 @@ crops the same way. It is read as data only; nothing is ever unpickled.
 
 Version 2 (written) keeps the descriptors, nine tenths of a version-1 file (read, and written on
 request), as one float16 array inside the JSON: zlib-compressed, base64, SHA-256-checked, decoded
-with `numpy.frombuffer`. Each encoded detection names its row, in file order.
+with `numpy.frombuffer`. Each encoded detection names its row, in file order. Version 3 (read, and
+written on request) keeps them product-quantized (keyregion/pq.py): a byte per 4 numbers, with
+the codebook fitted on the file's own views beside them, both arrays stored as version 2 stores
+its one. The codebook is ~0.5 MB, so version 3 is the smaller only beyond a few thousand
+identities (a district, not a parking lot).
 
 Merged dictionaries keep their first flight in `source` and the others, in order, in
 `source.merged_from`; each detection's `flight` indexes `[source, *source.merged_from]`, so a
@@ -40,13 +44,16 @@ from .errors import InputError
 from .fileio import atomic_open, read_untrusted
 from .formats import ENCODER_FORMAT, ENCODER_VERSION
 from .geo import LocalFrame
+from .pq import CODEBOOK_DTYPE, ProductQuantizer
 from .text import loads_json
 
 FORMAT = "keyregion-identity-dictionary"
-VERSION = 2                # written by default
-VERSIONS = (1, 2)          # read, and written on request
+VERSION = 2                # written by default (3 on request: compact only at city scale, its codebook ~0.5 MB)
+VERSIONS = (1, 2, 3)       # read, and written on request
+_VERSIONS_TEXT = ", ".join(map(str, VERSIONS[:-1])) + f" or {VERSIONS[-1]}"
 SCHEMA_RESOURCE = "schemas/dictionary.schema.json"
 DESCRIPTOR_DTYPE = "<f2"   # version 2: float16, 11 significant bits: a cosine of unit rows moves by < 1e-3
+CODE_DTYPE = "|u1"         # version 3: a product-quantization code a slice (the codebook: CODEBOOK_DTYPE)
 DESCRIPTOR_DECIMALS = 6    # version 1: ≤ 5e-7 per number, so a cosine moves by < 2e-5 (~7 kB per 960)
 NORM_TOLERANCE = 1e-3      # descriptors are L2-normalised; rounding moves the norm by ~1e-5
 CENTRE_TOLERANCE_M = 0.5   # how far outside its quad an identity's centre may sit
@@ -84,7 +91,7 @@ class DetectionRecord:
 
     def to_json(self, row: int | None = None) -> dict:
         """As a file holds it: `flight` only when not 0; the descriptor as `row` of the file's
-        `descriptors` block (version 2) or, without a row, as its numbers (version 1)."""
+        `descriptors` block (versions 2 and 3) or, without a row, as its numbers (version 1)."""
         doc = {"flight": int(self.flight)} if self.flight else {}
         doc.update(frame=int(self.frame), bbox_xyxy=[round(float(v), 2) for v in self.bbox_xyxy],
                    score=round(float(self.score), 4))
@@ -113,7 +120,7 @@ class Identity:
     detections: list[DetectionRecord] = field(default_factory=list)
 
     def to_json(self, rows: Iterator[int] | None = None) -> dict:
-        """`rows` numbers the encoded detections' descriptors (version 2); without it they are written out."""
+        """`rows` numbers the encoded detections' descriptors (versions 2, 3); without it they are written out."""
         lat, lon = self.center_latlon
         return {"id": int(self.id), "center": {"lat": round(float(lat), 8), "lon": round(float(lon), 8)},
                 "corners": [[round(float(a), 8), round(float(b), 8)] for a, b in np.asarray(self.corners_latlon)],
@@ -151,6 +158,9 @@ class IdentityDictionary:
     path: Path | None = field(default=None, init=False, repr=False)
     file_bytes: int | None = field(default=None, init=False, repr=False)
     file_version: int | None = field(default=None, init=False, repr=False)
+    # a version-3 file's descriptors as decoded and its `descriptors` block: written back as they were while the
+    # descriptors are unchanged (re-encoding decoded views moves ~10 % of their codes: round trips would drift)
+    _quantized: tuple[np.ndarray, dict] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.descriptor_dim is None:
@@ -164,25 +174,46 @@ class IdentityDictionary:
     def to_json(self, version: int = VERSION) -> dict:
         """The document in format `version`, numbers rounded as written (a second round trip changes nothing)."""
         if version not in VERSIONS:
-            raise DictionaryError(f"format version {version}: this keyregion writes {' or '.join(map(str, VERSIONS))}")
-        rows = itertools.count() if version == 2 else None
+            raise DictionaryError(f"format version {version}: this keyregion writes {_VERSIONS_TEXT}")
+        rows = itertools.count() if version > 1 else None
         doc = {"format": FORMAT, "version": version, "created": self.created, "source": _plain(self.source),
                "detector": _plain(self.detector), "association": _plain(self.association),
                "encoder": self.encoder, "descriptor_dim": int(self.descriptor_dim),
                "identities": [i.to_json(rows) for i in self.identities]}
-        if rows is not None:
-            doc["descriptors"] = _encode_descriptors(self.descriptors()[0])
+        if version == 2:
+            doc["descriptors"] = _encode_array(self.descriptors()[0], DESCRIPTOR_DTYPE)
+        elif version == 3:
+            doc["descriptors"] = self._quantized_block(doc["identities"])
         return doc
+
+    def _quantized_block(self, identities: list[dict]) -> dict:
+        """Version 3's `descriptors` (`identities`: as the document has them): the codebook fitted on
+        these views, and their codes. The views are checked first: their codes cannot show a NaN."""
+        views = _unit_rows(self.descriptors()[0], [where for where, _ in _encoded(identities)])
+        if self._quantized is not None and np.array_equal(self._quantized[0], views):
+            return self._quantized[1]
+        if len(views):
+            pq = ProductQuantizer.fit(views)
+            codebook, codes = pq.centroids, pq.encode(views)
+        else:
+            subspaces = ProductQuantizer.subspaces_for(int(self.descriptor_dim))
+            codebook = np.zeros((subspaces, 0, int(self.descriptor_dim) // subspaces))
+            codes = np.zeros((0, subspaces))
+        return {"quantizer": "product", "codebook": _encode_array(codebook, CODEBOOK_DTYPE),
+                "codes": _encode_array(codes, CODE_DTYPE)}
 
     @classmethod
     def from_json(cls, doc: Any, encoder_checked: bool = False) -> IdentityDictionary:
         """Build from a parsed document, after `validate` (so a bad one never gets half-used);
         `encoder_checked`: its encoder was validated already (a tile's, with its folder's manifest)."""
-        rows = iter(_validated(doc, encoder_checked))
+        views = _validated(doc, encoder_checked)
+        rows = iter(views)
         dictionary = cls(doc["source"], doc["detector"], doc["association"], doc["encoder"],
                          [Identity.from_json(i, rows) for i in doc["identities"]], doc["created"],
                          int(doc["descriptor_dim"]))
         dictionary.file_version = doc["version"]
+        if doc["version"] == 3:
+            dictionary._quantized = (views, doc["descriptors"])
         return dictionary
 
     def to_text(self, version: int = VERSION, with_encoder: bool = True) -> str:
@@ -411,10 +442,11 @@ def _validator(version: int, encoder_checked: bool = False) -> Draft202012Valida
     jsonschema takes ~3 ms per 800 numbers."""
     fast = copy.deepcopy(schema())
     del fast["allOf"]
-    if version == 2:
+    if version > 1:
         fast["required"].append("descriptors")
+        fast["properties"]["descriptors"] = {"$ref": f"#/$defs/{'quantized' if version == 3 else 'descriptor'}_block"}
     del fast["$defs"]["descriptor_numbers"]["items"]
-    kind = "descriptor_row" if version == 2 else "descriptor_numbers"
+    kind = "descriptor_row" if version > 1 else "descriptor_numbers"
     fast["$defs"]["detection"]["properties"]["descriptor"] = {"$ref": f"#/$defs/{kind}"}
     if encoder_checked:   # a tile's, checked with its folder's manifest: ~20 ms a tile saved (Flight Path #1's)
         fast["properties"]["encoder"] = {"type": "object"}
@@ -425,7 +457,7 @@ def validate(doc: Any) -> None:
     """Raise DictionaryError naming the first problem (`where: what`), or return if the document is usable.
 
     Format and version first, then finite numbers, the schema, what the schema cannot say, and the
-    descriptors themselves (version 2: decoded, their hash checked).
+    descriptors themselves (versions 2 and 3: decoded, their hashes checked).
     """
     _validated(doc)
 
@@ -441,10 +473,11 @@ def _validated(doc: Any, encoder_checked: bool = False) -> np.ndarray:
     if "version" not in doc:
         raise DictionaryError("missing key 'version'")
     version = doc["version"]
-    if type(version) is int and version > VERSION:
-        raise DictionaryError(f"version: {version} is newer than this keyregion reads ({VERSION}): upgrade keyregion")
+    if type(version) is int and version > VERSIONS[-1]:
+        raise DictionaryError(f"version: {version} is newer than this keyregion reads ({VERSIONS[-1]}): upgrade "
+                              "keyregion")
     if version not in VERSIONS or type(version) is not int:   # before the schema, whose checks depend on it
-        raise DictionaryError(f"version: {_describe(version)}, expected {' or '.join(map(str, VERSIONS))}")
+        raise DictionaryError(f"version: {_describe(version)}, expected {_VERSIONS_TEXT}")
     _check_finite({k: v for k, v in doc.items() if k != "encoder"} if encoder_checked else doc, [])
     errors = list(_validator(version, encoder_checked).iter_errors(doc))
     if errors:
@@ -566,13 +599,17 @@ def _check_quad(where: str, quad: np.ndarray, centre: np.ndarray) -> None:
                               "swapped?)")
 
 
+def _encoded(identities: list[dict]) -> list[tuple[str, Any]]:
+    """(where, `descriptor` value) of each encoded detection, in file order."""
+    return [(f"identities[{k}].detections[{j}].descriptor", det["descriptor"])
+            for k, ident in enumerate(identities) for j, det in enumerate(ident["detections"]) if "descriptor" in det]
+
+
 def _descriptor_rows(doc: dict) -> np.ndarray:
-    """The encoded detections' descriptors as either version stores them, checked finite and of unit norm:
+    """The encoded detections' descriptors as any version stores them, checked finite and of unit norm:
     float32, one row per encoded detection in file order."""
     dim = doc["descriptor_dim"]
-    encoded = [(f"identities[{k}].detections[{j}].descriptor", det["descriptor"])
-               for k, ident in enumerate(doc["identities"]) for j, det in enumerate(ident["detections"])
-               if "descriptor" in det]
+    encoded = _encoded(doc["identities"])
     if doc["version"] == 1:
         for where, values in encoded:
             _check_numbers(where, values, dim)
@@ -582,19 +619,45 @@ def _descriptor_rows(doc: dict) -> np.ndarray:
             if row != k:
                 raise DictionaryError(f"{where}: row {row}, expected {k} (the encoded detections take the rows of "
                                       "descriptors in file order)")
-        rows = _decode_descriptors(doc["descriptors"], len(encoded), dim)
+        block = doc["descriptors"]
+        rows = (_decode_array(block, "descriptors", [len(encoded), dim], DESCRIPTOR_DTYPE,
+                              "the encoded detections × descriptor_dim")
+                if doc["version"] == 2 else _dequantized(block, len(encoded), dim))
+    return _unit_rows(rows, [where for where, _ in encoded])
+
+
+def _unit_rows(rows: np.ndarray, names: list[str]) -> np.ndarray:
+    """`rows` as float32, if finite and of unit norm; `names`: where each row is, for the message."""
     finite = np.isfinite(rows)
     if not finite.all():
         r, c = np.argwhere(~finite)[0]
-        raise DictionaryError(f"{encoded[r][0]}[{c}]: {rows[r, c]} is not a finite number")
+        raise DictionaryError(f"{names[r]}[{c}]: {rows[r, c]} is not a finite number")
     with np.errstate(over="ignore"):   # a number past float32: norm inf, refused below, with no numpy warning
         rows = rows.astype(np.float32)
         norms = np.linalg.norm(rows, axis=1)
     off = np.flatnonzero(np.abs(norms - 1.0) > NORM_TOLERANCE)
     if off.size:
-        raise DictionaryError(f"{encoded[off[0]][0]}: norm {norms[off[0]]:.4g}, expected 1 (descriptors are "
+        raise DictionaryError(f"{names[off[0]]}: norm {norms[off[0]]:.4g}, expected 1 (descriptors are "
                               "L2-normalised)")
     return rows
+
+
+def _dequantized(block: dict, n: int, dim: int) -> np.ndarray:
+    """Version 3's block as n × dim float32 unit rows: the codebook (subspaces × centroids × width, the
+    slices covering descriptor_dim), then the codes (n × subspaces, each below the centroids)."""
+    shape = block["codebook"]["shape"]
+    if len(shape) != 3 or shape[0] * shape[2] != dim or not shape[0] or shape[1] > 256 or (n and not shape[1]):
+        raise DictionaryError(f"descriptors.codebook.shape: {shape}, expected [slices, centroids (1 to 256), "
+                              f"numbers a slice] with slices × numbers = {dim} (descriptor_dim)")
+    codebook = _decode_array(block["codebook"], "descriptors.codebook", shape, CODEBOOK_DTYPE, "")
+    if not np.isfinite(codebook).all():
+        raise DictionaryError("descriptors.codebook: holds a number that is not finite")
+    codes = _decode_array(block["codes"], "descriptors.codes", [n, shape[0]], CODE_DTYPE,
+                          "the encoded detections × codebook slices")
+    if codes.size and int(codes.max()) >= shape[1]:
+        raise DictionaryError(f"descriptors.codes: a code of {int(codes.max())}, but the codebook has "
+                              f"{shape[1]} centroids a slice")
+    return ProductQuantizer(codebook.astype(np.float32)).decode(codes)
 
 
 def _check_numbers(where: str, values: list, dim: int) -> None:
@@ -607,42 +670,48 @@ def _check_numbers(where: str, values: list, dim: int) -> None:
         raise DictionaryError(f"{where}: {len(values)} numbers, expected {dim} (descriptor_dim)")
 
 
-def _encode_descriptors(rows: np.ndarray) -> dict:
-    """Version 2's `descriptors` block of N×D rows; `_decode_descriptors` reads it back. zlib's default level:
-    level 9 took 7× as long for 1 % less (Flight Path #1's 2689 × 960)."""
+_DTYPE_NAMES = {DESCRIPTOR_DTYPE: "float16", CODE_DTYPE: "uint8"}
+
+
+def _encode_array(array: np.ndarray, dtype: str) -> dict:
+    """A `descriptors` array block (version 2's rows, version 3's codebook and codes); `_decode_array` reads
+    it back. zlib's default level: level 9 took 7× as long for 1 % less (Flight Path #1's 2689 × 960)."""
     with np.errstate(over="ignore"):   # a number past float16 becomes inf, refused by validate, with no numpy warning
-        raw = np.ascontiguousarray(rows, DESCRIPTOR_DTYPE).tobytes()
-    return {"dtype": DESCRIPTOR_DTYPE, "shape": list(rows.shape), "compression": "zlib",
+        raw = np.ascontiguousarray(array, dtype).tobytes()
+    return {"dtype": dtype, "shape": list(array.shape), "compression": "zlib",
             "sha256": hashlib.sha256(raw).hexdigest(), "data": base64.b64encode(zlib.compress(raw)).decode("ascii")}
 
 
-def _decode_descriptors(block: dict, n: int, dim: int) -> np.ndarray:
-    """Version 2's block as an n × dim float16 array, read as data: shape, length and SHA-256 checked first,
-    and never more inflated than the shape needs (a zlib bomb stops there)."""
-    if block["shape"] != [n, dim]:
-        raise DictionaryError(f"descriptors.shape: {block['shape']}, expected [{n}, {dim}] (the encoded "
-                              "detections × descriptor_dim)")
-    expected = n * dim * np.dtype(DESCRIPTOR_DTYPE).itemsize
+def _decode_array(block: dict, where: str, shape: list[int], dtype: str, meaning: str) -> np.ndarray:
+    """An array block of `shape` (`meaning`: what its sides count), read as data: dtype, shape, length and
+    SHA-256 checked first, and never more inflated than the shape needs (a zlib bomb stops there)."""
+    if block["dtype"] != dtype:
+        raise DictionaryError(f"{where}.dtype: {block['dtype']!r}, expected {dtype!r}")
+    if block["shape"] != shape:
+        raise DictionaryError(f"{where}.shape: {block['shape']}, expected {shape}" + (f" ({meaning})" if meaning else ""))
+    expected = math.prod(shape) * np.dtype(dtype).itemsize
     try:
         packed = base64.b64decode(block["data"], validate=True)
     except ValueError:   # binascii.Error, or characters outside ASCII
-        raise DictionaryError("descriptors.data: not base64 (a damaged or edited file?)") from None
+        raise DictionaryError(f"{where}.data: not base64 (a damaged or edited file?)") from None
     inflate = zlib.decompressobj()
     try:
         raw = inflate.decompress(packed, expected + 1)
     except zlib.error:
-        raise DictionaryError("descriptors.data: not a zlib stream (a damaged or edited file?)") from None
-    size = f"{n} × {dim} float16 need {expected} bytes"
+        raise DictionaryError(f"{where}.data: not a zlib stream (a damaged or edited file?)") from None
+    size = f"{' × '.join(map(str, shape))} {_DTYPE_NAMES[dtype]} need {expected} bytes"
     if len(raw) > expected or inflate.unused_data:
-        raise DictionaryError(f"descriptors.data: holds more than {size}")
+        raise DictionaryError(f"{where}.data: holds more than {size}")
     if not inflate.eof:
-        raise DictionaryError("descriptors.data: the zlib stream ends early (truncated)")
+        raise DictionaryError(f"{where}.data: the zlib stream ends early (truncated)")
     if len(raw) != expected:
-        raise DictionaryError(f"descriptors.data: holds {len(raw)} bytes, but {size}")
+        raise DictionaryError(f"{where}.data: holds {len(raw)} bytes, but {size}")
     if hashlib.sha256(raw).hexdigest() != block["sha256"]:
-        raise DictionaryError("descriptors.sha256: not the hash of the descriptors' bytes (a damaged or edited "
-                              "file): copy it again, or rebuild it with kr-map")
-    return np.frombuffer(raw, DESCRIPTOR_DTYPE).reshape(n, dim)
+        noun = where.split(".")[-1]
+        whose = f"{noun}'" if noun.endswith("s") else f"{noun}'s"
+        raise DictionaryError(f"{where}.sha256: not the hash of the {whose} bytes (a damaged or edited file): copy it "
+                              "again, or rebuild it with kr-map")
+    return np.frombuffer(raw, dtype).reshape(shape)
 
 
 _TYPES = {"null": "null", "boolean": "a boolean", "integer": "an integer", "number": "a number", "string": "a string",
@@ -734,7 +803,8 @@ def _parse(data: bytes) -> Any:
     try:
         return loads_json(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
-        if exc.pos >= len(text.rstrip()) - 1:
+        if exc.pos >= len(text.rstrip()) - 1 or (exc.msg.startswith("Unterminated string")   # cut in a base64 block
+                                                 and '"' not in text[exc.pos + 1:]):
             raise DictionaryError(f"ends early at line {exc.lineno} column {exc.colno}: truncated (an "
                                   "interrupted write or copy?)") from None
         raise DictionaryError(f"is not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})") from None

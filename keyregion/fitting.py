@@ -60,6 +60,17 @@ def frame_center(reg: Registration) -> np.ndarray:
     return frame_to_map_points(reg, (w / 2.0, h / 2.0))
 
 
+@dataclass(frozen=True)
+class Expected:
+    """What the flight says a registration should show, without GPS: the frame's scale (map px
+    per frame px: the barometer's ground resolution over the map's, or the last fix's) and,
+    where a compass gives one, the direction of the frame's +u axis in the map (`rotation_deg`
+    of `Registration`; on a north-up map, the heading)."""
+
+    scale: float
+    rotation_deg: float | None = None
+
+
 class HomographyFitter:
     """The robust frame→map fit and its sanity checks, which both registrars hold.
 
@@ -70,9 +81,10 @@ class HomographyFitter:
     def __init__(self, config: RegistrarConfig) -> None:
         self.config = config
 
-    def fit(self, src: np.ndarray, dst: np.ndarray, expected_scale: float, base: dict) -> Registration:
-        """A model from frame pixels `src` to map pixels `dst` (N, 2); `base` holds the
-        `Registration` fields the caller knows (mode, frame_size, level, feature counts)."""
+    def fit(self, src: np.ndarray, dst: np.ndarray, expected: Expected, base: dict) -> Registration:
+        """A model from frame pixels `src` to map pixels `dst` (N, 2), gated against `expected`;
+        `base` holds the `Registration` fields the caller knows (mode, frame_size, level,
+        feature counts)."""
         cfg = self.config
         base = {**base, "matches": len(src)}
         needed = max(4, min(cfg.min_inliers, cfg.min_similarity_inliers or cfg.min_inliers))
@@ -81,18 +93,17 @@ class HomographyFitter:
         src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
         thr = cfg.ransac_threshold_px * 2.0**base["level"]
         hom, _ = fit_homography(src, dst, thr, cfg.seed, cfg.ransac_max_iters, cfg.ransac_confidence, cfg.ransac)
-        reg = self._verify(hom, src, dst, thr, cfg.min_inliers, expected_scale, base, "homography")
+        reg = self._verify(hom, src, dst, thr, cfg.min_inliers, expected, base, "homography")
         if reg.ok or not cfg.min_similarity_inliers:
             return reg
         sim, _ = fit_similarity(src, dst, thr, cfg.seed, cfg.ransac_max_iters, cfg.ransac_confidence)
         sim = None if sim is None else np.vstack([sim, [0.0, 0.0, 1.0]])
-        fallback = self._verify(sim, src, dst, thr, cfg.min_similarity_inliers, expected_scale, base, "similarity")
+        fallback = self._verify(sim, src, dst, thr, cfg.min_similarity_inliers, expected, base, "similarity")
         return fallback if fallback.ok else replace(reg, reason=f"{reg.reason}; similarity: {fallback.reason}")
 
     def _verify(self, hom: np.ndarray | None, src: np.ndarray, dst: np.ndarray, thr: float, min_inliers: int,
-                expected_scale: float, base: dict, model: str) -> Registration:
-        """Count inliers of a fitted model and check its footprint; ok only if both pass."""
-        cfg = self.config
+                expected: Expected, base: dict, model: str) -> Registration:
+        """Count inliers of a fitted model and pass it through the gate; ok only if it passes."""
         base = {**base, "model": model}
         if hom is None or not np.all(np.isfinite(hom)) or abs(hom[2, 2]) < 1e-12:
             return Registration(False, f"RANSAC found no {model}", **base)
@@ -107,13 +118,7 @@ class HomographyFitter:
         hull = cv2.convexHull(src[inl].astype(np.float32))
         base.update(reprojection_rmse_px=float(np.sqrt(np.mean(err[inl] ** 2))), scale=scale, rotation_deg=rotation,
                     coverage=float(cv2.contourArea(hull)) / (w * h))
-        min_coverage = cfg.min_coverage if base["mode"] == "cold" else cfg.min_track_coverage
-        if base["coverage"] < min_coverage:
-            return Registration(False, f"inliers span {base['coverage']:.0%} of the frame < {min_coverage:.0%}",
-                                **base)
-        reason = footprint_problem(hom, base["frame_size"], expected_scale, scale_tolerance=cfg.scale_tolerance,
-                                   max_aspect_change=cfg.max_aspect_change,
-                                   max_corner_deviation_deg=cfg.max_corner_deviation_deg)
+        reason = gate_problem(hom, Registration(False, **base), expected, self.config)
         return Registration(not reason, reason, None if reason else hom, **base)
 
 
@@ -124,13 +129,52 @@ def better(a: Registration | None, b: Registration) -> Registration:
     return b if (b.ok, b.inliers) > (a.ok, a.inliers) else a
 
 
-def similarity_at(hom: np.ndarray, u: float, v: float) -> tuple[float, float]:
-    """Scale (sqrt |det J|) and +u-axis direction (deg, clockwise in the map) of H at (u, v)."""
+def jacobian_at(hom: np.ndarray, u: float, v: float) -> np.ndarray:
+    """The 2x2 local affine part of H at frame pixel (u, v)."""
     p = hom @ np.array([u, v, 1.0])
     x, y = p[0] / p[2], p[1] / p[2]
-    jac = np.array([[hom[0, 0] - x * hom[2, 0], hom[0, 1] - x * hom[2, 1]],
-                    [hom[1, 0] - y * hom[2, 0], hom[1, 1] - y * hom[2, 1]]]) / p[2]
+    return np.array([[hom[0, 0] - x * hom[2, 0], hom[0, 1] - x * hom[2, 1]],
+                     [hom[1, 0] - y * hom[2, 0], hom[1, 1] - y * hom[2, 1]]]) / p[2]
+
+
+def similarity_at(hom: np.ndarray, u: float, v: float) -> tuple[float, float]:
+    """Scale (sqrt |det J|) and +u-axis direction (deg, clockwise in the map) of H at (u, v)."""
+    jac = jacobian_at(hom, u, v)
     return float(math.sqrt(abs(np.linalg.det(jac)))), float(math.degrees(math.atan2(jac[1, 0], jac[0, 0])) % 360.0)
+
+
+def gate_problem(hom: np.ndarray, reg: Registration, expected: Expected, config: RegistrarConfig) -> str:
+    """The per-frame quality gate: why a fitted model with its inliers counted (`reg`'s
+    statistics) is no lock ('' if it is one). Every check of a registration is here, its
+    limits in `RegistrarConfig`: enough of the matches agree (`min_inlier_ratio`) and span the
+    frame (`min_coverage`, `min_track_coverage` when tracking), they agree closely
+    (`max_rmse_px` at level 0), the local affine part is well conditioned (singular values
+    within x`max_anisotropy`: 1/cos of the camera's tilt, x1.1 at 25 deg), the footprint is a
+    camera view of the expected scale (`footprint_problem`) and turned as the compass says
+    (`max_heading_error_deg`)."""
+    cfg = config
+    ratio = reg.inliers / max(reg.matches, 1)
+    if ratio < cfg.min_inlier_ratio:
+        return f"{reg.inliers} of {reg.matches} matches agree ({ratio:.0%} < {cfg.min_inlier_ratio:.0%})"
+    min_coverage = cfg.min_coverage if reg.mode == "cold" else cfg.min_track_coverage
+    if reg.coverage < min_coverage:
+        return f"inliers span {reg.coverage:.0%} of the frame < {min_coverage:.0%}"
+    max_rmse = cfg.max_rmse_px * 2.0**reg.level
+    if reg.reprojection_rmse_px > max_rmse:
+        return f"inliers reproject to {reg.reprojection_rmse_px:.1f} px RMS > {max_rmse:.1f}"
+    w, h = reg.frame_size
+    sv = np.linalg.svd(jacobian_at(hom, w / 2.0, h / 2.0), compute_uv=False)
+    if not sv[1] > 0 or sv[0] / sv[1] > cfg.max_anisotropy:
+        return f"homography is ill-conditioned (singular values {sv[0]:.3g} / {sv[1]:.3g})"
+    reason = footprint_problem(hom, reg.frame_size, expected.scale, scale_tolerance=cfg.scale_tolerance,
+                               max_aspect_change=cfg.max_aspect_change,
+                               max_corner_deviation_deg=cfg.max_corner_deviation_deg)
+    if reason or expected.rotation_deg is None or cfg.max_heading_error_deg is None:
+        return reason
+    off = abs((reg.rotation_deg - expected.rotation_deg + 180.0) % 360.0 - 180.0)
+    if off > cfg.max_heading_error_deg:
+        return f"heading {reg.rotation_deg:.0f} deg disagrees with the compass's {expected.rotation_deg:.0f} deg"
+    return ""
 
 
 def footprint_problem(hom: np.ndarray, frame_size: tuple[int, int], expected_scale: float, *,
@@ -164,5 +208,5 @@ def footprint_problem(hom: np.ndarray, frame_size: tuple[int, int], expected_sca
     return ""
 
 
-__all__ = ["HomographyFitter", "Registration", "better", "footprint_problem", "frame_center", "frame_to_map_points",
-           "similarity_at"]
+__all__ = ["Expected", "HomographyFitter", "Registration", "better", "footprint_problem", "frame_center",
+           "frame_to_map_points", "gate_problem", "jacobian_at", "similarity_at"]

@@ -27,6 +27,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -149,6 +150,19 @@ class Flight:
             raise FlightError(f"{path}: decodes to {image.shape[1]}×{image.shape[0]} px, but flight.json's camera is "
                               f"{self.camera.width}×{self.camera.height}; re-import the flight")
         return image
+
+    def read_ahead(self, rows: Iterable[TelemetryRow]) -> Iterator[tuple[TelemetryRow, np.ndarray]]:
+        """Each row with its frame, the next frame read and decoded in a thread meanwhile (one
+        ahead only: a slow consumer never piles frames up)."""
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="kr-read") as pool:
+            pending = None
+            for row in rows:
+                future = pool.submit(self.read_frame, row.frame)
+                if pending is not None:
+                    yield pending[0], pending[1].result()
+                pending = (row, future)
+            if pending is not None:
+                yield pending[0], pending[1].result()
 
     def truth(self) -> list[TruthRow] | None:
         path = self.root / "truth.csv"

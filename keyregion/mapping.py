@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,7 @@ from .errors import InputError
 from .flight import Flight, TelemetryRow, frame_name
 from .georeference import FrameGeoref, Georeferencer, project_box
 from .progress import bar as progress_bar
+from .threads import per_frame_threads
 
 DetectionSource = Callable[[str, "np.ndarray | None"], list[Detection]]
 
@@ -113,29 +115,39 @@ def ground_detections(flight: Flight, georeferencer: Georeferencer, detections: 
                       rows: Sequence[TelemetryRow] | None = None
                       ) -> tuple[list[FrameGeoref], list[GroundDetection], dict[str, float]]:
     """Pass 1: every frame georeferenced, its whole cars detected and projected to the ground
-    (or only `rows`, a run of the flight's frames: a task of a distributed kr-map)."""
+    (or only `rows`, a run of the flight's frames: a task of a distributed kr-map). The next frame
+    is decoded, and this frame's cars detected, in threads while this frame is georeferenced."""
     seconds = {"georeference": 0.0, "detect": 0.0}
     width, height = flight.camera.width, flight.camera.height
     needs_image = georeferencer.method == "keypoints" or getattr(detections, "needs_image", True)
+    rows = flight.telemetry if rows is None else rows
+    frames = flight.read_ahead(rows) if needs_image else ((row, None) for row in rows)
     georefs: list[FrameGeoref] = []
     found: list[GroundDetection] = []
-    bar = progress_bar(flight.telemetry if rows is None else rows, desc="kr-map", unit="frame", disable=not progress)
-    for row in bar:
-        image = flight.read_frame(row.frame) if needs_image else None
-        start = time.perf_counter()
-        georef = georeferencer(row, image)
-        georefs.append(georef)
-        seconds["georeference"] += time.perf_counter() - start
-        if not georef.ok:
-            continue
-        start = time.perf_counter()
-        for det in detections(frame_name(row.frame), image):
-            if _inside(det.bbox, width, height, config.edge_margin_px):
-                found.append(GroundDetection(row.frame, det.bbox, det.score, project_box(georef, det.bbox),
-                                             georef.gsd_m(det.center)))
-        seconds["detect"] += time.perf_counter() - start
-        bar.set_postfix(registered=sum(g.ok for g in georefs), detections=len(found))
+    bar = progress_bar(frames, desc="kr-map", unit="frame", total=len(rows), disable=not progress)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="kr-detect") as pool:
+        for row, image in bar:
+            detected = pool.submit(_timed, detections, frame_name(row.frame), image)
+            start = time.perf_counter()
+            georef = georeferencer(row, image)
+            georefs.append(georef)
+            seconds["georeference"] += time.perf_counter() - start
+            dets, detect_s = detected.result()
+            seconds["detect"] += detect_s
+            if not georef.ok:
+                continue
+            for det in dets:
+                if _inside(det.bbox, width, height, config.edge_margin_px):
+                    found.append(GroundDetection(row.frame, det.bbox, det.score, project_box(georef, det.bbox),
+                                                 georef.gsd_m(det.center)))
+            bar.set_postfix(registered=sum(g.ok for g in georefs), detections=len(found))
     return georefs, found, seconds
+
+
+def _timed(detections: DetectionSource, name: str, image: np.ndarray | None) -> tuple[list[Detection], float]:
+    start = time.perf_counter()
+    dets = list(detections(name, image))
+    return dets, time.perf_counter() - start
 
 
 def sightings_in_view(georefs: Sequence[FrameGeoref], centers_en: np.ndarray, width: int, height: int,
@@ -172,7 +184,8 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
     file name and pixels); `encoder` an already fitted Omni-Modeler (another dictionary's, so
     that two dictionaries can be merged) or None to fit one on this flight's crops.
     """
-    georefs, found, seconds = ground_detections(flight, georeferencer, detections, config, progress)
+    with per_frame_threads():   # see threads.py; fitting, below, keeps the process's threads
+        georefs, found, seconds = ground_detections(flight, georeferencer, detections, config, progress)
     start = time.perf_counter()
     identities = flight_identities(flight, georefs, found, config)
     seconds["associate"] = time.perf_counter() - start

@@ -28,7 +28,7 @@ import numpy as np
 
 from .camera import Intrinsics, apply_homography, pose_from_ground_homography
 from .errors import InputError
-from .fitting import HomographyFitter, Registration, better, frame_center, frame_to_map_points
+from .fitting import Expected, HomographyFitter, Registration, better, frame_center, frame_to_map_points
 from .geo import ReferenceMap
 from .mapindex import MapIndex, MapWindow, index_engines
 from .matchers import MATCHERS, PAIR_MATCHERS, Features, Matcher, PairMatcher, make_matcher, turn_image
@@ -70,7 +70,32 @@ class RegistrarConfig:
     two frames of 10 m/s flight at 1 fps). `rotations_deg` re-extracts the frame turned by
     quarter turns; the default is no sweep: SIFT is rotation invariant, and an engine that is
     not (`Matcher.rotation_invariant` False) names the turns a frame is described at
-    (`frame_rotations_deg`). `recover_cold` lets a `Tracker` retry a lost frame with a cold start.
+    (`frame_rotations_deg`).
+
+    Quality gate (`fitting.gate_problem`, every check of a registration in one place): besides
+    the inlier count, coverage and footprint above, at least `min_inlier_ratio` of the matches
+    must be inliers, their reprojection RMS at most `max_rmse_px` (at level 0), the local affine
+    part's singular values within x`max_anisotropy` of each other, and, where the telemetry has
+    a compass heading, the frame's rotation within `max_heading_error_deg` of it (None: unchecked).
+    True registrations measured (SIFT, simulator 300 ft and ilkeston cross-line): inlier ratio
+    down to 8 % (3 % for XFeat, whose mutual nearest neighbours are not ratio-tested: the limit
+    is the engine's weakest), RMS up to 1.8 px, singular values within x1.05, rotation within
+    13 deg of the compass. The two that came out x1.14 and x1.17 (a 25-30 deg tilt no airframe here flies)
+    were fits whose perspective terms were unpinned (14 and 38 inliers on 6-17 % of the frame),
+    their decomposed camera 37 m and 10 m off: x1.1 refuses them. Where the intrinsics are known
+    (`pose_problem`), the camera decomposed from the fit must also be within `max_tilt_deg` of the
+    IMU's tilt (of nadir without one): true fixes came out within 1.2 deg on the simulator and
+    within 18 deg on ilkeston (its gimbal attitude unrecorded, its focal length 9 % off), a fit on
+    7 % of a frame at 21 deg and 48 m off.
+
+    Scales: a tracked frame is resized by the scale its last fix measured (on ilkeston 15 % off
+    the barometer's: a height above take-off, a focal length from the 35 mm equivalent); without
+    a fix, the barometer's ground resolution x each of `gsd_factors` is tried (e.g. (1, 0.8, 1.25))
+    and the best by inliers kept. The footprint is gated against the barometer's scale either way.
+
+    Re-acquisition (`Tracker`): a frame lost around the last fix is searched again in windows
+    grown by `track_margin_px` x each of `reacquire_factors` in turn, then, if `recover_cold`, by a
+    cold start over the whole map index.
     """
 
     scale_pyramid: tuple[float, ...] = (1.0, 0.5, 0.25)
@@ -90,6 +115,13 @@ class RegistrarConfig:
     scale_tolerance: float = 1.5
     max_aspect_change: float = 1.3
     max_corner_deviation_deg: float = 25.0
+    min_inlier_ratio: float = 0.02
+    max_rmse_px: float = 2.5
+    max_anisotropy: float = 1.1
+    max_heading_error_deg: float | None = 30.0
+    max_tilt_deg: float | None = 20.0
+    gsd_factors: tuple[float, ...] = (1.0,)
+    reacquire_factors: tuple[float, ...] = (2.0, 4.0)
     recover_cold: bool = True
 
     def __post_init__(self) -> None:
@@ -101,6 +133,9 @@ class RegistrarConfig:
             raise InputError(f"scale_pyramid must be positive scales, got {self.scale_pyramid}")
         if self.sector_factor <= 1.0:
             raise InputError(f"sector_factor must be > 1 (a sector must hold a footprint), got {self.sector_factor}")
+        if not self.gsd_factors or min(self.gsd_factors) <= 0 or min(self.reacquire_factors, default=1.0) <= 0:
+            raise InputError(f"gsd_factors and reacquire_factors must be positive, got {self.gsd_factors} and "
+                             f"{self.reacquire_factors}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -138,6 +173,19 @@ def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: Referenc
     return CameraFix(float(u), float(v), float(abs(cam[2])), tilt)
 
 
+def pose_problem(fix: CameraFix, config: RegistrarConfig, roll_deg: float | None = None,
+                 pitch_deg: float | None = None) -> str:
+    """Why the camera decomposed from a registration is not one the airframe flies ('' if it is):
+    its optical axis more than `max_tilt_deg` off the IMU's tilt (straight down without an IMU).
+    The gate of a registration that needs the intrinsics; `gate_problem` holds the others."""
+    if config.max_tilt_deg is None:
+        return ""
+    imu = math.degrees(math.acos(math.cos(math.radians(roll_deg or 0.0)) * math.cos(math.radians(pitch_deg or 0.0))))
+    if abs(fix.tilt_deg - imu) > config.max_tilt_deg:
+        return f"the fit puts the camera {fix.tilt_deg:.0f} deg off nadir, the IMU {imu:.0f} deg"
+    return ""
+
+
 # --------------------------------------------------------------------------------------------
 # the registrars
 
@@ -153,9 +201,12 @@ class Registrar(Protocol):
     needs_prior: bool
 
     def register(self, frame_rgb: np.ndarray, prior: tuple[float, float] | Registration | None = None,
-                 frame_gsd_m: float | None = None) -> Registration:
+                 frame_gsd_m: float | None = None, *, heading_deg: float | None = None,
+                 margin_px: float | None = None) -> Registration:
         """Register one frame: at a cold start without `prior`, else around it (a map pixel
-        (u, v), or the previous frame's registration)."""
+        (u, v), or the previous frame's registration) with `margin_px` (default
+        `config.track_margin_px`) for the motion since; `heading_deg` (a compass) gates the
+        frame's rotation."""
 
 
 def _checked_frame(frame_rgb: np.ndarray, frame_gsd_m: float | None) -> np.ndarray:
@@ -236,7 +287,8 @@ class IndexRegistrar:
         return [((i + 0.5) * self.index.width / nu, (j + 0.5) * self.index.height / nv)
                 for j in range(nv) for i in range(nu)]
 
-    def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str) -> Registration:
+    def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str,
+             expected: Expected) -> Registration:
         """Match the view against the window's features, then fit."""
         base = {"mode": mode, "frame_size": frame_size, "frame_features": len(view.features),
                 "map_features": len(window.features), "level": view.level}
@@ -246,48 +298,57 @@ class IndexRegistrar:
             return Registration(False, "no map features in the searched window", **base)
         pairs = self.matcher.match(view.features, window.features)
         return self.fitter.fit(view.features.keypoints[pairs[:, 0]], window.features.keypoints[pairs[:, 1]],
-                               view.scale, base)
+                               expected, base)
 
     # -- entry point --------------------------------------------------------------------------
 
     def register(self, frame_rgb: np.ndarray, prior: tuple[float, float] | Registration | None = None,
-                 frame_gsd_m: float | None = None) -> Registration:
+                 frame_gsd_m: float | None = None, *, heading_deg: float | None = None,
+                 margin_px: float | None = None) -> Registration:
         """Register one frame.
 
         Without `prior` every sector of the map is searched (cold start). With a map pixel
         (u, v) only the window around it is, large enough for the footprint at any heading;
         with the previous frame's `Registration` the window is its footprint's bounding box
-        (smaller: the heading is known), and its scale stands in for an unknown frame GSD.
-        Either way the window grows by `track_margin_px` for the motion between frames.
+        (smaller: the heading is known), and the frame is resized by its measured scale.
+        Without one, the frame GSD x each of `gsd_factors` is tried (the pyramid if unknown).
+        Either way the window grows by `margin_px` (default `track_margin_px`) for the motion
+        between frames. Every candidate passes the quality gate against the expected scale and
+        `heading_deg`.
         """
         start = time.perf_counter()
         frame = _checked_frame(frame_rgb, frame_gsd_m)
         size = (frame.shape[1], frame.shape[0])
         cfg, mode = self.config, "cold" if prior is None else "track"
-        if frame_gsd_m is not None:
-            scales = [frame_gsd_m / self.index.gsd_m]
-        elif isinstance(prior, Registration):
+        margin = cfg.track_margin_px if margin_px is None else margin_px
+        expected = None if frame_gsd_m is None else frame_gsd_m / self.index.gsd_m
+        if isinstance(prior, Registration):
+            # the last fix measured the scale: truer than a barometer that reads above take-off
             scales = [prior.scale]
+            expected = prior.scale if expected is None else expected
+        elif expected is not None:
+            scales = [expected * f for f in cfg.gsd_factors]
         else:
             scales = list(cfg.scale_pyramid)
         best: Registration | None = None
         for view in self._views(frame, scales, self.frame_turns(prior)):
+            gate = Expected(view.scale if expected is None else expected, heading_deg)
             footprint = self._footprint_radius(view, size)
             track_radius = footprint + cfg.track_margin_px
             if prior is None:
                 radius = cfg.sector_factor * footprint
                 windows = [(c, radius) for c in self._sector_centers(radius, footprint)]
             elif isinstance(prior, Registration):
-                windows = [_footprint_window(prior, cfg.track_margin_px)]
+                windows = [_footprint_window(prior, margin)]
             else:
-                windows = [(prior, track_radius)]
+                windows = [(prior, footprint + margin)]
             found = None
             for center, radius in windows:
-                found = better(found, self._fit(view, self.index.window(center, radius, view.level), size, mode))
+                found = better(found, self._fit(view, self.index.window(center, radius, view.level), size, mode, gate))
             if prior is None and found.ok:
                 # a sector only had to contain the footprint: re-match on the tracking window
                 window = self.index.window(frame_center(found), track_radius, view.level)
-                found = better(found, self._fit(view, window, size, mode))
+                found = better(found, self._fit(view, window, size, mode, gate))
             best = better(best, found)
         return replace(best, seconds=time.perf_counter() - start)
 
@@ -361,8 +422,10 @@ class WindowRegistrar:
         return window, to_map
 
     def register(self, frame_rgb: np.ndarray, prior: tuple[float, float] | Registration | None = None,
-                 frame_gsd_m: float | None = None) -> Registration:
-        """Register one frame in the window(s) around `prior` (see the class docstring)."""
+                 frame_gsd_m: float | None = None, *, heading_deg: float | None = None,
+                 margin_px: float | None = None) -> Registration:
+        """Register one frame in the window(s) around `prior` (see the class docstring), grown by
+        `margin_px` map px (default `track_margin_px`)."""
         start = time.perf_counter()
         frame = _checked_frame(frame_rgb, frame_gsd_m)
         size = (frame.shape[1], frame.shape[0])
@@ -371,11 +434,13 @@ class WindowRegistrar:
         if isinstance(found, str):
             return Registration(False, found, seconds=time.perf_counter() - start, **base)
         hyps, scale = found
+        margin = self.config.track_margin_px if margin_px is None else margin_px
         best: Registration | None = None
         for hom in hyps:
-            window, to_map = self._window(hom, size, self.config.track_margin_px / scale)
+            window, to_map = self._window(hom, size, margin / scale)
             kp_frame, kp_window, _ = self.matcher.match_pair(frame, window)
-            reg = self.fitter.fit(kp_frame, apply_homography(to_map, kp_window).reshape(-1, 2), scale,
+            reg = self.fitter.fit(kp_frame, apply_homography(to_map, kp_window).reshape(-1, 2),
+                                  Expected(scale, heading_deg),
                                   {**base, "frame_features": len(kp_frame), "map_features": len(kp_window),
                                    "level": 0})
             best = better(best, reg)
@@ -389,20 +454,31 @@ class WindowRegistrar:
 class Tracker:
     """Registers successive frames of one flight: each frame is searched around the last
     registered one, or around `hint` (a map pixel: `--init`, the filter's prediction) before
-    the first; a lost frame retries a cold start when `recover_cold` is set and the registrar
-    can cold-start at all."""
+    the first. A frame lost there is re-acquired step by step (VNS: tracking, then a wider
+    search, then the whole map): in windows grown by each of `reacquire_factors`, then by a
+    cold start when `recover_cold` is set and the registrar can cold-start at all. Only a
+    registration that passed the quality gate becomes the next frame's prior."""
 
     def __init__(self, registrar: Registrar) -> None:
         self.registrar = registrar
         self.prior: Registration | None = None
 
     def __call__(self, frame: np.ndarray, frame_gsd_m: float | None = None,
-                 hint: tuple[float, float] | None = None) -> Registration:
-        reg = self.registrar.register(frame, self.prior if self.prior is not None else hint, frame_gsd_m)
-        searched_near = self.prior is not None or hint is not None
-        if not reg.ok and searched_near and self.registrar.config.recover_cold and not self.registrar.needs_prior:
-            cold = self.registrar.register(frame, None, frame_gsd_m)
-            reg = replace(cold, seconds=cold.seconds + reg.seconds) if cold.ok else reg
+                 hint: tuple[float, float] | None = None, heading_deg: float | None = None) -> Registration:
+        cfg, near = self.registrar.config, self.prior if self.prior is not None else hint
+        reg = self.registrar.register(frame, near, frame_gsd_m, heading_deg=heading_deg)
+        seconds = reg.seconds
+        if near is not None:
+            retries = [(near, cfg.track_margin_px * f) for f in cfg.reacquire_factors]
+            if cfg.recover_cold and not self.registrar.needs_prior:
+                retries.append((None, None))
+            for prior, margin in retries:
+                if reg.ok:
+                    break
+                retry = self.registrar.register(frame, prior, frame_gsd_m, heading_deg=heading_deg, margin_px=margin)
+                seconds += retry.seconds
+                reg = retry if retry.ok else reg
+        reg = replace(reg, seconds=seconds)
         if reg.ok:
             self.prior = reg
         return reg
@@ -442,4 +518,4 @@ def make_registrar(engine: str, ref_map: ReferenceMap, *, index: str | Path | Ma
 
 __all__ = ["COLD_START_HELP", "CameraFix", "HomographyFitter", "IndexRegistrar", "Registrar", "RegistrarConfig",
            "Registration", "Tracker", "WindowRegistrar", "camera_position", "frame_center", "frame_to_map_points",
-           "make_registrar", "registrar_engines"]
+           "make_registrar", "pose_problem", "registrar_engines"]

@@ -35,13 +35,13 @@ from pathlib import Path
 import numpy as np
 from jsonschema import Draft202012Validator
 
-from .dictionary import VERSION as DICTIONARY_VERSION
 from .dictionary import (DictionaryError, Identity, IdentityDictionary, _enu, _schema_problem, _sort_key, merge,
                          utc_now, validate)
 from .fileio import atomic_folder, read_json, write_json
 
 FORMAT = "keyregion-tiled-dictionary"
 VERSION = 1
+DICTIONARY_VERSION = 2   # the tiles' format: version 3 fits a codebook (~0.5 MB) to each file, more than most tiles
 MANIFEST = "manifest.json"
 SCHEMA_RESOURCE = "schemas/tiles.schema.json"
 CELL_M = 250.0       # default cell side: a parking lot or two, about a 300 ft frame's footprint and a half

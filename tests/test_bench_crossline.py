@@ -25,7 +25,8 @@ def test_rows_give_each_engine_per_split_then_pooled_with_wrong_locks_apart():
                                      ["xfeat", "2 + 3", "1"]]
     pooled = rows[2]
     assert pooled[3:6] == [4, 0.75, "1 / 3"]                     # frames, lock rate, wrong locks / locks
-    assert pooled[6] == pytest.approx(3.0) and pooled[8] == pytest.approx(3.0)   # median error, s / frame
+    assert pooled[6] == pytest.approx(1 / 3)                       # wrong-lock rate: over the locks
+    assert pooled[7] == pytest.approx(3.0) and pooled[9] == pytest.approx(3.0)   # median error, s / frame
     assert rows[3][4:6] == [0.5, "0 / 1"]                         # a coasting frame is no lock, but has an error
 
 

@@ -122,8 +122,20 @@ def test_convert_writes_version_1_for_older_keyregions_on_request(saved, tmp_pat
     assert len(doc["identities"][0]["detections"][0]["descriptor"]) == 16
 
 
+def test_convert_writes_the_product_quantized_version_3_on_request(tmp_path, capsys):
+    old = make_dictionary().save(tmp_path / "v2.json")
+    code, out, err = run(["convert", old, "-o", tmp_path / "v3.json", "--format-version", "3", "--json"], capsys)
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    new = IdentityDictionary.load(tmp_path / "v3.json")
+    assert (summary["from_version"], summary["version"], new.file_version) == (2, 3, 3)
+    assert json.loads((tmp_path / "v3.json").read_text())["descriptors"]["quantizer"] == "product"
+    before = IdentityDictionary.load(old).descriptors()[0]
+    assert (np.einsum("nd,nd->n", new.descriptors()[0], before) > 0.999).all()
+
+
 def test_convert_refuses_an_unknown_version_and_an_existing_output(saved, tmp_path, capsys):
-    code, _, err = run(["convert", saved, "-o", tmp_path / "out.json", "--format-version", "3"], capsys)
+    code, _, err = run(["convert", saved, "-o", tmp_path / "out.json", "--format-version", "4"], capsys)
     assert code == 2 and "--format-version" in one_line(err) and not (tmp_path / "out.json").exists()
     code, _, err = run(["convert", saved, "-o", saved], capsys)
     assert code == 2 and "already exists" in one_line(err)

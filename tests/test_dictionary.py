@@ -1,4 +1,4 @@
-"""The identity dictionary: JSON round trip (format versions 1 and 2), validation, loading bad files,
+"""The identity dictionary: JSON round trip (format versions 1, 2 and 3), validation, loading bad files,
 atomic saves, merging."""
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def encode_block(rows: np.ndarray) -> dict:
             "sha256": hashlib.sha256(raw).hexdigest(), "data": base64.b64encode(zlib.compress(raw)).decode()}
 
 
-@pytest.mark.parametrize("version", [2, 1])
+@pytest.mark.parametrize("version", [3, 2, 1])
 def test_save_then_load_round_trips_exactly(version, tmp_path):
     d = make_dictionary()
     d.save(tmp_path / "d.json", version=version)
@@ -110,7 +110,10 @@ def test_save_then_load_round_trips_exactly(version, tmp_path):
     assert (tmp_path / "again.json").read_bytes() == (tmp_path / "d.json").read_bytes()
     original, _ = d.descriptors()
     restored, _ = loaded.descriptors()
-    assert restored.dtype == np.float32 and (np.abs(restored - original) <= half_ulp(original, version)).all()
+    if version == 3:   # fewer views than centroids: each slice is its own centroid, float16, renormalised
+        assert restored.dtype == np.float32 and (np.einsum("nd,nd->n", restored, original) > 1 - 1e-6).all()
+    else:
+        assert restored.dtype == np.float32 and (np.abs(restored - original) <= half_ulp(original, version)).all()
     assert loaded.identities[2].corners_latlon.shape == (4, 2) and loaded.descriptor_dim == DIM
 
 
@@ -132,7 +135,7 @@ def test_version_2_keeps_the_descriptors_as_one_float16_array_in_file_order(tmp_
     d = make_dictionary(n_detections=2)
     d.identities[1] = replace(d.identities[1], detections=[replace(d.identities[1].detections[0], descriptor=None),
                                                            d.identities[1].detections[1]])
-    doc = d.to_json()
+    doc = d.to_json(2)
     rows = [det["descriptor"] for i in doc["identities"] for det in i["detections"] if "descriptor" in det]
     assert rows == list(range(9)) and "descriptor" not in doc["identities"][1]["detections"][0]
     stored = decode_block(doc["descriptors"])
@@ -144,7 +147,7 @@ def test_a_version_1_file_loads_and_saves_as_version_2_with_the_same_identities(
     d = make_dictionary()
     d.save(tmp_path / "v1.json", version=1)
     old = IdentityDictionary.load(tmp_path / "v1.json")
-    old.save(tmp_path / "v2.json")
+    old.save(tmp_path / "v2.json", version=2)
     new = IdentityDictionary.load(tmp_path / "v2.json")
     assert (old.file_version, new.file_version) == (1, 2)
     assert old.summary()["version"] == 1 and new.summary()["version"] == 2
@@ -176,8 +179,8 @@ def test_version_2_is_under_40_percent_of_version_1_for_realistic_descriptors(tm
 
 
 def test_save_refuses_a_format_version_it_does_not_write(tmp_path):
-    with pytest.raises(DictionaryError, match="format version 3: this keyregion writes 1 or 2"):
-        make_dictionary().save(tmp_path / "d.json", version=3)
+    with pytest.raises(DictionaryError, match="format version 4: this keyregion writes 1, 2 or 3"):
+        make_dictionary().save(tmp_path / "d.json", version=4)
     assert not (tmp_path / "d.json").exists()
 
 
@@ -280,9 +283,9 @@ def half_norm(doc):
 
 PROBLEMS = [   # of both versions
     (set_at("format", "keyregion-detections"), "not a keyregion identity dictionary"),
-    (set_at("version", 3), "version: 3 is newer than this keyregion reads (2)"),
-    (set_at("version", 0), "version: the number 0, expected 1 or 2"),
-    (set_at("version", True), "version: a boolean, expected 1 or 2"),
+    (set_at("version", 4), "version: 4 is newer than this keyregion reads (3)"),
+    (set_at("version", 0), "version: the number 0, expected 1, 2 or 3"),
+    (set_at("version", True), "version: a boolean, expected 1, 2 or 3"),
     (lambda doc: doc.pop("version"), "missing key 'version'"),
     (lambda doc: doc.pop("identities"), "missing key 'identities'"),
     (set_at("created", "yesterday"), "created: the string 'yesterday' is not in the expected form"),
@@ -378,8 +381,43 @@ VERSION_2_PROBLEMS = [
     (packed(lambda raw: zlib.compress(raw[:-1] + b"\x01")), "descriptors.sha256: not the hash"),
 ]
 
-CASES = ([(2, *p) for p in PROBLEMS] + [(1, *p) for p in PROBLEMS] + [(1, *p) for p in VERSION_1_PROBLEMS]
-         + [(2, *p) for p in VERSION_2_PROBLEMS])
+def repacked(key: str, change):
+    """A mutation of version 3's `descriptors.<key>` array: `change(array)` in place, hash kept right."""
+    def mutate(doc):
+        block = doc["descriptors"][key]
+        raw = zlib.decompress(base64.b64decode(block["data"]))
+        array = np.frombuffer(raw, block["dtype"]).reshape(block["shape"]).copy()
+        change(array)
+        raw = array.tobytes()
+        block.update(sha256=hashlib.sha256(raw).hexdigest(), data=base64.b64encode(zlib.compress(raw)).decode())
+    return mutate
+
+
+def _set(index, value):
+    def change(array):
+        array[index] = value
+    return change
+
+
+VERSION_3_PROBLEMS = [
+    (set_at("descriptors.quantizer", "scalar"), "descriptors.quantizer: the string 'scalar', expected 'product'"),
+    (set_at("descriptors.codes.dtype", "<f2"), "descriptors.codes.dtype: the string '<f2', expected '|u1'"),
+    (set_at("descriptors.codebook.shape", [4, 15, 5]), "descriptors.codebook.shape: [4, 15, 5], expected [slices, "
+                                                       f"centroids (1 to 256), numbers a slice] with slices × numbers "
+                                                       f"= {DIM}"),
+    (set_at("descriptors.codes.shape", [14, 4]), "descriptors.codes.shape: [14, 4], expected [15, 4]"),
+    (set_at("descriptors.codes.sha256", "0" * 64), "descriptors.codes.sha256: not the hash of the codes' bytes"),
+    (set_at("descriptors.codebook.sha256", "0" * 64),
+     "descriptors.codebook.sha256: not the hash of the codebook's bytes"),
+    (repacked("codes", _set((2, 1), 200)), "descriptors.codes: a code of 200, but the codebook has 15 centroids"),
+    (repacked("codebook", _set((0, 0, 0), np.inf)), "descriptors.codebook: holds a number that is not finite"),
+    (repacked("codebook", lambda a: a.fill(0)), "identities[0].detections[0].descriptor: norm 0, expected 1"),
+    (set_at("identities[1].detections[0].descriptor", 7),
+     "identities[1].detections[0].descriptor: row 7, expected 3 (the encoded detections take the rows"),
+]
+
+CASES = ([(v, *p) for v in (3, 2, 1) for p in PROBLEMS] + [(1, *p) for p in VERSION_1_PROBLEMS]
+         + [(2, *p) for p in VERSION_2_PROBLEMS] + [(3, *p) for p in VERSION_3_PROBLEMS])
 
 
 @pytest.mark.parametrize("version, mutate, message", CASES, ids=[f"v{v}: {m}" for v, _, m in CASES])

@@ -274,6 +274,7 @@ def test_kr_map_offers_every_backbone():
 @pytest.mark.parametrize("name", list(BACKBONES))
 def test_onnx_runtime_gives_the_torch_descriptors(name, fitted_on, tiny_crops, monkeypatch):
     model = fitted_on(name)
+    monkeypatch.setenv("KEYREGION_PRECISION", "float32")
     monkeypatch.setenv("KEYREGION_RUNTIME", "torch")
     with_torch = model.transform(tiny_crops)
     monkeypatch.setenv("KEYREGION_RUNTIME", "onnx")
@@ -292,3 +293,53 @@ def test_an_onnx_export_of_other_weights_is_replaced(tmp_path, monkeypatch):
     export(other, ("conv2",), 32, 64, path)       # the file of seed 0 now holds seed 1's graph
     taps = onnx_taps(backbone, ("conv2",), 32, 64)
     assert taps.weights_sha256 == backbone.weights_sha256 != other.weights_sha256
+
+
+def _int8_sessions(model) -> list:
+    return [s for s in model.network._sessions.values() if s is not None and "-int8-" in s.path.name]
+
+
+def test_int8_encoding_stays_close_to_float32_and_travels_in_the_state(fitted, monkeypatch):
+    model, crops = fitted
+    assert model.activation_ranges_, "fitting measured no activation ranges"
+    monkeypatch.setenv("KEYREGION_PRECISION", "float32")
+    exact = model.transform(crops)
+    monkeypatch.setenv("KEYREGION_PRECISION", "int8")
+    int8 = model.transform(crops)
+    assert _int8_sessions(model), "the int8 graph was not used"
+    cosines = (exact * int8).sum(axis=1)
+    assert cosines.min() > 0.97 and not np.allclose(exact, int8, atol=1e-5)
+    again = OmniModeler.from_state(json.loads(json.dumps(model.get_state())))
+    assert np.allclose(again.transform(crops), int8, atol=1e-6)   # the state rounds to float32 precision
+
+
+def test_an_encoder_without_activation_ranges_encodes_in_float32(fitted, monkeypatch):
+    model, crops = fitted
+    state = json.loads(json.dumps(model.get_state()))
+    del state["backbone"]["activation_ranges"]
+    old = OmniModeler.from_state(state)
+    monkeypatch.setenv("KEYREGION_PRECISION", "float32")
+    assert np.allclose(old.transform(crops), model.transform(crops), atol=1e-6)
+    monkeypatch.setenv("KEYREGION_PRECISION", "int8")
+    old.transform(crops)
+    assert not _int8_sessions(old)
+
+
+@pytest.mark.parametrize("ranges", [{"x": [0.0]}, {"x": [1.0, 2.0]}, {"x": ["a", 1.0]}, [[0.0, 1.0]]])
+def test_damaged_activation_ranges_are_refused_in_one_line(fitted, ranges):
+    state = json.loads(json.dumps(fitted[0].get_state()))
+    state["backbone"]["activation_ranges"] = ranges
+    with pytest.raises(InputError, match="activation_ranges"):
+        OmniModeler.from_state(state)
+
+
+def test_ranges_measured_on_another_graph_fall_back_to_float32_with_a_warning(fitted, monkeypatch):
+    model, crops = fitted
+    state = json.loads(json.dumps(model.get_state()))
+    state["backbone"]["activation_ranges"] = {f"other/{k}": v for k, v in state["backbone"]["activation_ranges"].items()}
+    foreign = OmniModeler.from_state(state)
+    monkeypatch.setenv("KEYREGION_PRECISION", "float32")
+    exact = foreign.transform(crops)
+    monkeypatch.setenv("KEYREGION_PRECISION", "int8")
+    with pytest.warns(UserWarning, match="does not quantize to int8"):
+        assert np.array_equal(foreign.transform(crops), exact)

@@ -520,7 +520,8 @@ def test_keypoint_fixes_come_in_the_frame_they_are_asked_for(pipeline_world, loc
 
 def stub_flight(frames: int) -> SimpleNamespace:
     rows = [TelemetryRow(k, float(k), alt_m=60.0) for k in range(frames)]
-    return SimpleNamespace(telemetry=rows, read_frame=lambda frame: np.zeros((4, 4, 3), np.uint8))
+    frame = np.zeros((4, 4, 3), np.uint8)
+    return SimpleNamespace(telemetry=rows, read_ahead=lambda rows: ((row, frame) for row in rows))
 
 
 def test_the_loop_starts_from_the_users_guess_then_asks_with_the_filters_prediction():

@@ -91,6 +91,7 @@ def locate_line(engine: str, target: Path, ref_map: ReferenceMap, truth: list[Tr
 
 COLUMNS = [Column("engine"), Column("mosaic lines"), Column("localized line"), Column("frames"),
            Column("lock rate", ".0%"), Column(f"wrong locks (> {WRONG_LOCK_M:g} m) / locks"),
+           Column("wrong-lock rate", ".0%"),
            Column("median error m", ".2f"), Column("p90 error m", ".2f"), Column("s / frame", ".2f"),
            Column("map index s", ".1f")]
 
@@ -103,12 +104,13 @@ def engine_rows(runs: Sequence[EngineRun]) -> list[list]:
         for r in mine:
             s = r.score
             rows.append([engine, " + ".join(map(str, r.split.mapped)), str(r.split.target), s.frames, s.lock_rate,
-                         f"{s.wrong_locks} / {s.locked}", s.median_m, s.p90_m, r.seconds_per_frame, r.index_s])
+                         f"{s.wrong_locks} / {s.locked}", s.wrong_lock_rate, s.median_m, s.p90_m, r.seconds_per_frame,
+                         r.index_s])
         if len(mine) > 1:
             s = score_track([p for r in mine for p in r.points])
             frames = sum(len(r.points) for r in mine)
             rows.append([engine, "all splits", ", ".join(str(r.split.target) for r in mine), s.frames, s.lock_rate,
-                         f"{s.wrong_locks} / {s.locked}", s.median_m, s.p90_m,
+                         f"{s.wrong_locks} / {s.locked}", s.wrong_lock_rate, s.median_m, s.p90_m,
                          sum(r.seconds_per_frame * len(r.points) for r in mine) / frames, None])
     return rows
 
@@ -136,11 +138,12 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
     protocol = ("Per split: the other lines mosaicked by `kr-mosaic MAPLINES --georef telemetry` (self-calibrated; "
                 "**the mapping lines' EXIF GPS places them**, as a mapping flight's GPS may), then the line localized "
                 "by `kr-locate LINE --mode ENGINE --map MOSAIC.tif` with its lat/lon blanked (height and heading "
-                "kept), cold-started over the whole mosaic, scored afterwards against its EXIF GPS (consumer GNSS, "
-                "a few metres: errors below ~2 m are GPS-limited). Errors over the frames with a position (lock or "
-                f"coast); a wrong lock is a locked frame more than {WRONG_LOCK_M:g} m off. s / frame: wall time of "
-                "the localization loop over the line's frames on this machine (shared, so an upper bound), the map "
-                "index built before it and timed apart.")
+                "kept), cold-started over the whole mosaic (a lost frame re-acquired in widened windows, then by a "
+                "cold start; every registration through the quality gate of `RegistrarConfig`), scored afterwards "
+                "against its EXIF GPS (consumer GNSS, a few metres: errors below ~2 m are GPS-limited). Errors over "
+                "the frames with a position (lock or coast); a wrong lock is a locked frame more than "
+                f"{WRONG_LOCK_M:g} m off. s / frame: wall time of the localization loop over the line's frames on "
+                "this machine (shared, so an upper bound), the map index built before it and timed apart.")
     table = Table(f"{name.replace('-', '_')}_keypoints", f"Real flight: {name}, keypoint localization against a "
                   "mosaic of its other lines", f"kr-eval real OUT --only {name}-keypoints", list(COLUMNS),
                   engine_rows(runs),

@@ -27,10 +27,11 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, Python {platform.python_version()}, {platform.system()}"
 
 
-def kr(*args: str, quiet: bool = True) -> dict:
+def kr(*args: str, quiet: bool = True, scripts: Path | None = None) -> dict:
     """Run a console script with --json (and -q, for the commands that have a progress bar to
-    silence) and return its summary (a failure names the command and its error)."""
-    exe = Path(sys.executable).with_name(args[0])
+    silence) and return its summary (a failure names the command and its error). `scripts`: the
+    folder of another installation's scripts (an earlier commit's, for a before/after benchmark)."""
+    exe = (scripts or Path(sys.executable).parent) / args[0]
     done = subprocess.run([str(exe), *args[1:], "--json", *(["-q"] if quiet else [])], capture_output=True, text=True)
     if done.returncode:
         tail = (done.stderr.strip().splitlines() or ["(no message)"])[-1]

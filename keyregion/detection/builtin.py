@@ -21,6 +21,7 @@ from torch import Tensor
 
 from ..fileio import file_sha256
 from ..ort import onnxruntime
+from ..threads import DETECTOR
 from .carnet import WEIGHTS_PATH, load_carnet, predict
 
 OUTPUTS = ("heatmap", "size", "offset")
@@ -64,10 +65,9 @@ def _first(pairs):
 class OnnxCarNet:
     """CarNet's ONNX export in ONNX Runtime, called like the torch model (so `predict` takes either)."""
 
-    def __init__(self, path: str | Path, threads: int = 1) -> None:
+    def __init__(self, path: str | Path, threads: int = DETECTOR) -> None:
         ort = onnxruntime()
         options = ort.SessionOptions()
-        # one thread: a second is only ~1.25× faster on an idle 2-core CPU, but 2× slower when one core is busy
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 

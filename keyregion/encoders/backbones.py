@@ -36,7 +36,7 @@ from torch import nn
 
 from ..errors import InputError
 from ..fileio import file_sha256
-from .runtime import OnnxTaps, onnx_taps, runtime
+from .runtime import OnnxTaps, calibrate, onnx_taps, precision, ranges_digest, runtime
 from .vgg import TAPS as VGG_TAPS
 from .vgg import VGG11, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
 
@@ -97,22 +97,30 @@ class Backbone(ABC):
         return tap.channels, height // tap.stride, width // tap.stride
 
     @torch.no_grad()
-    def tap(self, images: np.ndarray | torch.Tensor, layers: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
-        """The named feature maps (N×C×h×w) of a batch, running only as deep as the deepest one needs."""
+    def tap(self, images: np.ndarray | torch.Tensor, layers: tuple[str, ...] | None = None,
+            ranges: dict[str, list[float]] | None = None) -> dict[str, torch.Tensor]:
+        """The named feature maps (N×C×h×w) of a batch, running only as deep as the deepest one needs;
+        with activation `ranges` (`calibrate`), through the int8 graph where the precision says so."""
         layers = tuple(layers or self.DEFAULT_LAYERS)
         self.check_layers(layers)
-        x = _as_float(images)
-        self.check_size(x.shape[3], x.shape[2])
-        compiled = self._compiled(layers, x.shape[2], x.shape[3])
-        out = compiled(x) if compiled is not None else self._run(x, set(layers))
+        height, width = images.shape[1:3] if isinstance(images, np.ndarray) else images.shape[2:4]
+        self.check_size(width, height)
+        compiled = self._compiled(layers, height, width, ranges)
+        out = compiled(images) if compiled is not None else self._run(_as_float(images), set(layers))
         return {name: out[name] for name in layers}
 
-    def _compiled(self, layers: tuple[str, ...], height: int, width: int) -> OnnxTaps | None:
-        """The ONNX Runtime taps for these layers and crop size, made once per backbone (None: torch)."""
+    def calibrate(self, images: np.ndarray, layers: tuple[str, ...]) -> dict[str, list[float]] | None:
+        """The activation ranges of these crops (N×H×W×3 uint8) for int8 encoding, or None without ONNX Runtime."""
+        taps = self._compiled(tuple(layers), *images.shape[1:3], None)
+        return calibrate(taps, images) if taps is not None else None
+
+    def _compiled(self, layers: tuple[str, ...], height: int, width: int,
+                  ranges: dict[str, list[float]] | None) -> OnnxTaps | None:
+        """The ONNX Runtime taps for these layers, crop size and ranges, made once per backbone (None: torch)."""
         sessions = self.__dict__.setdefault("_sessions", {})
-        key = (layers, height, width, runtime())
+        key = (layers, height, width, runtime(), precision(), ranges_digest(ranges) if ranges else None)
         if key not in sessions:
-            sessions[key] = onnx_taps(self, layers, height, width)
+            sessions[key] = onnx_taps(self, layers, height, width, ranges if key[4] == "int8" else None)
         return sessions[key]
 
 

@@ -43,20 +43,21 @@ def _as_rgb(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def _axis_vector(weight: np.ndarray, xs: np.ndarray, ys: np.ndarray, gx: np.ndarray, gy: np.ndarray,
+def _axis_vector(weight: np.ndarray, xs: np.ndarray, ys: np.ndarray, tensor: tuple[np.ndarray, np.ndarray, np.ndarray],
                  foreground: np.ndarray) -> complex:
-    """Long axis as a doubled-angle vector: foreground moments plus the gradient structure tensor.
+    """Long axis as a doubled-angle vector: foreground moments plus the gradient structure tensor
+    (`tensor`: per pixel gx·gx, gy·gy, gx·gy summed over the colour channels; all arrays flat).
 
     Each term has the coherence of its own 2×2 tensor as length, so a clear blob or clear
     parallel edges outvote an unclear one; gradients run across the long axis, hence the minus.
     """
     w = weight * foreground + 1e-12
     t = w.sum()
-    mx, my = (w * xs).sum() / t, (w * ys).sum() / t
-    a, b, c = (w * (xs - mx) ** 2).sum(), (w * (ys - my) ** 2).sum(), (w * (xs - mx) * (ys - my)).sum()
+    mx, my = w @ xs / t, w @ ys / t
+    dx, dy = xs - mx, ys - my
+    a, b, c = w @ (dx * dx), w @ (dy * dy), w @ (dx * dy)
     blob = complex(a - b, 2 * c) / (a + b + 1e-12)
-    a, b, c = ((weight * (gx * gx).sum(axis=2)).sum(), (weight * (gy * gy).sum(axis=2)).sum(),
-               (weight * (gx * gy).sum(axis=2)).sum())
+    a, b, c = (weight @ component for component in tensor)
     edges = -complex(a - b, 2 * c) / (a + b + 1e-12)
     return blob + edges
 
@@ -90,10 +91,12 @@ def long_axis_deg(patch: np.ndarray, box: tuple[float, float, float, float], ref
     foreground = np.maximum(dist - np.median(dist[rim]), 0.0) * inside
     gx = cv2.Sobel(lab, cv2.CV_64F, 1, 0, ksize=3)  # colour gradients: a red car on grey asphalt
     gy = cv2.Sobel(lab, cv2.CV_64F, 0, 1, ksize=3)  # has almost no brightness edge
+    tensor = tuple(np.einsum("ijk,ijk->ij", f, g).ravel() for f, g in ((gx, gx), (gy, gy), (gx, gy)))
     cx, cy, size = (x1 + x2) / 2, (y1 + y2) / 2, max(x2 - x1, y2 - y1)
     theta, along, across = 0.0, 0.3 * size, 0.3 * size
+    flat_x, flat_y, foreground = xs.ravel(), ys.ravel(), foreground.ravel()
     for _ in range(refinements + 1):
-        v = _axis_vector(_window(xs, ys, cx, cy, along, across, theta), xs, ys, gx, gy, foreground)
+        v = _axis_vector(_window(xs, ys, cx, cy, along, across, theta).ravel(), flat_x, flat_y, tensor, foreground)
         theta, along, across = 0.5 * math.atan2(v.imag, v.real), 0.45 * size, 0.18 * size
     return math.degrees(theta)
 

@@ -35,6 +35,7 @@ from ..formats import ENCODER_FORMAT, ENCODER_VERSION
 from .colour import BINS, centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
+from .runtime import CALIBRATION_CROPS
 
 ICA_MAX_ITER = 100  # FastICA may stop unconverged here: 50 and 200 iterations re-identified alike
 SOFTNESS = 0.1      # soft assignment temperature, as a share of the mean squared distance to the nearest word
@@ -150,7 +151,8 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
             views = [chunk, chunk[:, ::-1, ::-1]] if self.half_turn == "both" else [chunk]
-            taps = [self.network.tap(np.ascontiguousarray(v), self.tapped) for v in views]
+            ranges = getattr(self, "activation_ranges_", None)
+            taps = [self.network.tap(np.ascontiguousarray(v), self.tapped, ranges) for v in views]
             yield chunk, {name: torch.cat([t[name].permute(0, 2, 3, 1).flatten(1, 2) for t in taps], dim=1)
                           .numpy().astype(dtype, copy=False) for name in self.tapped}
 
@@ -160,9 +162,11 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         """Learn letters and words per layer from unannotated crops (labels are never used).
 
         At most `max_fit_crops` crops are used, and from them `max_samples` positions per
-        layer, drawn evenly over the crops with `random_state`.
+        layer, drawn evenly over the crops with `random_state`. The backbone's activation ranges
+        are measured on them too, for int8 encoding (`runtime.py`); fitting itself is float32.
         """
         self._check()
+        self.activation_ranges_ = None
         rng = np.random.default_rng(self.random_state)
         if len(crops) > self.max_fit_crops:
             crops = [crops[i] for i in np.sort(rng.choice(len(crops), self.max_fit_crops, replace=False))]
@@ -178,6 +182,8 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             if len(x) > self.max_samples:
                 x = x[np.sort(rng.choice(len(x), self.max_samples, replace=False))]
             self.layer_models_[name] = self._fit_layer(x)
+        few = np.linspace(0, len(images) - 1, min(len(images), CALIBRATION_CROPS)).round().astype(int)
+        self.activation_ranges_ = self.network.calibrate(images[np.unique(few)], self.tapped)
         return self
 
     def _fit_layer(self, samples: np.ndarray) -> LayerModel:
@@ -206,7 +212,9 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             weights = np.zeros_like(d2)
             weights[np.arange(len(d2)), d2.argmin(axis=1)] = 1.0
         else:
-            weights = np.exp((d2.min(axis=1, keepdims=True) - d2) * np.float32(1.0 / model.bandwidth))
+            # below e^-80 of the nearest word a weight is nothing in float32; clipped, exp skips its slow underflow
+            weights = np.exp(np.maximum((d2.min(axis=1, keepdims=True) - d2) * np.float32(1.0 / model.bandwidth),
+                                        np.float32(-80.0)))
             weights /= weights.sum(axis=1, keepdims=True)
         hist = np.sqrt(weights.reshape(n, p, -1).mean(axis=1))  # square root: bursty words count less
         return hist / np.maximum(np.linalg.norm(hist, axis=1, keepdims=True), 1e-12)
@@ -250,7 +258,8 @@ class OmniModeler(TransformerMixin, BaseEstimator):
                 "backbone": {"name": net.name, "id": net.backbone_id, "weights_sha256": net.weights_sha256,
                              "config": dict(net.config),
                              "taps": {name: {"channels": net.TAPS[name].channels, "stride": net.TAPS[name].stride}
-                                      for name in self.tapped}},
+                                      for name in self.tapped},
+                             **({"activation_ranges": self.activation_ranges_} if self.activation_ranges_ else {})},
                 "layers": {name: m.to_json() for name, m in self.layer_models_.items()}}
 
     @classmethod
@@ -279,6 +288,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
                              f"{expected['weights_sha256'][:12]}); {net.backbone_id} differs: pass "
                              f"the same {net.name} weights file (--backbone-weights)")
         model.layer_models_ = {name: LayerModel.from_json(d) for name, d in state["layers"].items()}
+        model.activation_ranges_ = _checked_ranges(expected.get("activation_ranges"))
         return model
 
 
@@ -297,6 +307,20 @@ class _EncodingLayer:
         unmixing_t = model.unmixing.T.astype(np.float32)
         return cls(unmixing_t, (model.mean @ model.unmixing.T).astype(np.float32), model.words.T.astype(np.float32),
                    (model.words ** 2).sum(1).astype(np.float32), model.bandwidth)
+
+
+def _checked_ranges(ranges) -> dict[str, list[float]] | None:
+    """An encoder state's activation ranges: tensor name → [lowest, highest], finite, lowest ≤ 0 ≤ highest."""
+    if ranges is None:
+        return None
+    ok = isinstance(ranges, dict) and all(
+        isinstance(k, str) and isinstance(v, list) and len(v) == 2
+        and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v) and v[0] <= 0 <= v[1]
+        for k, v in ranges.items())
+    if not ok:
+        raise InputError("the encoder's activation_ranges are damaged (expected tensor name → [lowest, highest]): "
+                         "remake the dictionary with kr-map")
+    return {k: [float(lo), float(hi)] for k, (lo, hi) in ranges.items()}
 
 
 def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -132,7 +132,8 @@ class DescriptorMemory:
         cfg = self.config
         if self.ground is None or len(self.ground) < 2 or len(predicted_en) == 0 or sigma_m > cfg.reuse_max_sigma_m:
             return {}
-        shift = frame_shift(predicted_en, self.ground, 3 * sigma_m + cfg.reuse_gate_m, cfg.reuse_gate_m)
+        shift = frame_shift(predicted_en, self.ground, 3 * sigma_m + cfg.reuse_gate_m, cfg.reuse_gate_m,
+                            prior_m=sigma_m + cfg.reuse_gate_m)
         if shift is None:
             return {}
         d = np.linalg.norm(predicted_en[:, None, :] + shift - self.ground[None, :, :], axis=2)
@@ -149,12 +150,14 @@ class DescriptorMemory:
 
 
 def frame_shift(points: np.ndarray, reference: np.ndarray, reach_m: float, tolerance_m: float,
-                min_pairs: int = 3) -> np.ndarray | None:
+                min_pairs: int = 3, prior_m: float | None = None) -> np.ndarray | None:
     """The translation (within `reach_m`) that lays most `points` within `tolerance_m` of a
     `reference` point, refined over its supporters; None when fewer than `min_pairs` agree, or
     when a second translation at least a car's length away is as well supported. A row of evenly
-    parked cars fits a shift by one space almost as well as the true one: the runner-up may come
-    close, and the cars `DescriptorMemory`'s caller encodes again to verify tell the two apart."""
+    parked cars fits a shift by one space as well as the true one: there the prediction decides
+    when it can, that is when exactly one of the best-supported shifts lies within `prior_m` of
+    no shift at all (a locked filter is good to about a metre, a parking space is 2.5 m); the
+    cars `DescriptorMemory`'s caller encodes again to verify catch what slips through."""
     offsets = (reference[None, :, :] - points[:, None, :]).reshape(-1, 2)
     offsets = offsets[np.linalg.norm(offsets, axis=1) <= reach_m]
     if len(offsets) < min_pairs:
@@ -166,5 +169,11 @@ def frame_shift(points: np.ndarray, reference: np.ndarray, reach_m: float, toler
         return None
     rival = np.linalg.norm(offsets - offsets[best], axis=1) > 2 * tolerance_m + 1.0
     if rival.any() and support[rival].max() >= support[best]:
-        return None
+        if prior_m is None:
+            return None
+        top = np.flatnonzero(support == support[best])
+        close = top[np.linalg.norm(offsets[top], axis=1) <= prior_m]
+        if len(close) == 0 or np.ptp(offsets[close], axis=0).max() > 2 * tolerance_m:
+            return None
+        best = int(close[0])
     return offsets[near[best]].mean(axis=0)

@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..dictionary import IdentityDictionary
 from ..errors import InputError
@@ -99,6 +100,28 @@ def _inverted_file(vectors: np.ndarray, seed: int):
     return index
 
 
+class GroundViews:
+    """Which identities lie near a ground point, and which views are theirs, in time that grows with
+    the answer, not with the dictionary: a k-d tree of the identities' centres (local metres) and
+    each identity's run of views (`owners`, the view → identity index, is sorted: a dictionary lists
+    its views identity by identity). Once locked, this is all a frame asks of a city."""
+
+    def __init__(self, centers: np.ndarray, owners: np.ndarray) -> None:
+        self.tree = cKDTree(np.asarray(centers, np.float64).reshape(-1, 2))
+        self.starts = np.searchsorted(owners, np.arange(len(centers) + 1))
+
+    def near(self, en: tuple[float, float], radius_m: float) -> np.ndarray:
+        """Indices (sorted) of the identities whose centre lies within `radius_m` of `en`."""
+        return np.sort(np.asarray(self.tree.query_ball_point(np.asarray(en, np.float64), radius_m), np.int64))
+
+    def views(self, identities: np.ndarray) -> np.ndarray:
+        """The views of `identities` (sorted, unique indices), in view order."""
+        lo, hi = self.starts[identities], self.starts[np.asarray(identities) + 1]
+        if not len(lo):
+            return np.zeros(0, np.int64)
+        return np.repeat(hi - (hi - lo).cumsum(), hi - lo) + np.arange((hi - lo).sum())
+
+
 class IdentityIndex:
     """A dictionary's encoded views (`vectors`, unit rows; `owners`, their identity's index) and its
     identities' ground centres (`centers`, local metres of the dictionary's frame) and `ids`.
@@ -114,6 +137,7 @@ class IdentityIndex:
         self.search = ViewSearch(self.vectors, seed=config.seed)
         lat, lon = dictionary.centers_latlon().T
         self.centers = np.column_stack(self.frame.to_enu(lat, lon)).reshape(-1, 2)
+        self.ground = GroundViews(self.centers, self.owners)
         self.ids = np.array([i.id for i in dictionary.identities], np.int64)
         self.n_identities = len(dictionary.identities)
 
@@ -140,8 +164,8 @@ class IdentityIndex:
         return said
 
     def near(self, en: tuple[float, float], radius_m: float) -> np.ndarray:
-        """Indices of the identities whose centre lies within `radius_m` of `en`."""
-        return np.flatnonzero(np.linalg.norm(self.centers - np.asarray(en), axis=1) <= radius_m)
+        """Indices (sorted) of the identities whose centre lies within `radius_m` of `en`."""
+        return self.ground.near(en, radius_m)
 
     def match(self, descriptors: np.ndarray, candidates: np.ndarray | None = None) -> list[tuple[int, int, float]]:
         """(query, identity, probability) of the most probable identity of each query over the
@@ -151,7 +175,7 @@ class IdentityIndex:
             k = min(self.config.k, len(self.vectors))
             nearest, sims = self.search.nearest(descriptors, k)
         else:
-            keep = np.isin(owners, candidates)
+            keep = self.ground.views(np.unique(candidates))
             vectors, owners = self.vectors[keep], owners[keep]
             if len(vectors) == 0:
                 return []
@@ -180,8 +204,8 @@ class IdentityIndex:
         best: dict[int, tuple[int, float, float]] = {}  # identity -> (query, probability, similarity)
         for q, point in enumerate(predicted_en):
             near = self.near(point, reach)
-            views = np.isin(self.owners, near)
-            if not views.any():
+            views = self.ground.views(near)
+            if not len(views):
                 continue
             sim = self.vectors[views] @ descriptors[q]
             ident, value = int(self.owners[views][int(np.argmax(sim))]), float(sim.max())

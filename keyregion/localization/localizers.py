@@ -29,7 +29,7 @@ from ..errors import InputError
 from ..flight import TelemetryRow
 from ..fitting import Registration, frame_to_map_points
 from ..geo import LocalFrame, ReferenceMap
-from ..registration import Registrar, Tracker, camera_position
+from ..registration import Registrar, Tracker, camera_position, pose_problem
 from .chain import FrameChain
 from .config import LocateConfig
 from .focus import DescriptorMemory, detection_window, image_points
@@ -204,8 +204,10 @@ class KeyRegionLocalizer:
 
     def _remember(self, fix: Fix, dets: Sequence[Detection], descriptors: np.ndarray | None,
                   row: TelemetryRow) -> None:
-        """This frame's cars for the next one: ground points by this fix, only from a trusted one."""
-        if not fix.ok or not fix.trusted or descriptors is None or not row.alt_m or row.alt_m <= 0:
+        """This frame's cars for the next one, their ground points by this fix. An untrusted fix is
+        remembered too: if it was wrong, its cars lie beyond the reach of the next frame's shift
+        search (`frame_shift`, around the filter's prediction) or fail the re-encoded check."""
+        if not fix.ok or descriptors is None or not row.alt_m or row.alt_m <= 0:
             self.memory.forget()
             return
         uv = np.array([d.center for d in dets])
@@ -252,7 +254,8 @@ class KeypointLocalizer:
     """kr-locate's keypoint mode: each frame registered to the reference map by a `Registrar`
     (tracked from frame to frame), the camera position from the homography. Until the tracker
     has a registration of its own, a prior narrows its search; a dense matcher needs one to
-    start at all."""
+    start at all. The compass gates the registration's rotation and the IMU the decomposed
+    camera's tilt (`pose_problem`): a frame that fails either gives no fix, and says why."""
 
     warnings: list[str] = []
     source = "keypoints"
@@ -272,11 +275,14 @@ class KeypointLocalizer:
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         hint = None if prior is None else \
             tuple(map(float, self.ref_map.latlon_to_pixel(*self.frame.to_latlon(*prior.en))))
-        reg = self.tracker(image, gsd, hint)
+        reg = self.tracker(image, gsd, hint, row.heading_deg)
         clock.lap("register")
         if not reg.ok:
             return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers)
         cam = camera_position(reg, self.camera, self.ref_map)
+        reason = pose_problem(cam, self.tracker.registrar.config, row.roll_deg, row.pitch_deg)
+        if reason:
+            return Fix(False, reason, matches=reg.matches, inliers=reg.inliers)
         e, n = self.frame.to_enu(*self.ref_map.pixel_to_latlon(cam.u, cam.v))
         residual = reg.reprojection_rmse_px * self.ref_map.gsd_m
         k = reg.inliers

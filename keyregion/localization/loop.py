@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -22,6 +21,7 @@ from ..filtering import FilterConfig, Measurement, TrackFilter
 from ..flight import Flight, TelemetryRow, frame_name
 from ..progress import bar as progress_bar
 from ..registration import COLD_START_HELP
+from ..threads import per_frame_threads
 from ..tracks import TrackPoint
 from .localizers import Localizer, Prior
 from .pose import Fix
@@ -57,7 +57,7 @@ def locate_flight(flight: Flight, localizer: Localizer, detections: Detections |
     `init_latlon`, a rough start position the user gives, is the prior until the first lock;
     a localizer that `needs_prior` is refused without one (before any frame is read). With
     `odometry`, each frame's motion since the last one is fused too (`--mode fused`)."""
-    return locate_frames(_read_ahead(flight, flight.telemetry), localizer, detections, filter_config, init_latlon,
+    return locate_frames(flight.read_ahead(flight.telemetry), localizer, detections, filter_config, init_latlon,
                          progress, total=len(flight.telemetry), odometry=odometry)
 
 
@@ -76,55 +76,42 @@ def locate_frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: 
 def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Localizer, detections: Detections | None,
             track: TrackFilter, init: Prior | None, progress: bool, total: int | None,
             odometry: VisualOdometry | None) -> Iterator[FrameResult]:
-    bar = progress_bar(frames, desc="kr-locate", unit="frame", total=total, disable=not progress)
-    locked, status, heading = 0, "nofix", None
-    for row, image in bar:
-        start = time.perf_counter()
-        displacement = odometry.measure(image, row) if odometry is not None else None
-        odometry_s = time.perf_counter() - start
-        if odometry is not None and odometry.heading_deg is not None:
-            heading = odometry.heading_deg   # this frame's, turned on from the last one's
-        near = track.predict(row.time_s) if status in ("lock", "coast") else None
-        if near is not None:
-            prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
-        else:
-            prior = init if locked == 0 else None
-        fix, dets, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
-        if odometry is not None:
-            seconds["odometry"] = odometry_s
-        start = time.perf_counter()
-        measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
-        state = track.step(row.time_s, measurement, displacement)
-        seconds["filter"] = time.perf_counter() - start
-        if odometry is not None and state.accepted and math.isfinite(fix.heading_deg):
-            odometry.anchor(fix.heading_deg)
-        point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
-                                     (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers,
-                                     sources=_sources(localizer, fix, state))
-        status, heading = point.status, point.heading_deg
-        locked += status == "lock"
-        bar.set_postfix(locked=locked)
-        yield FrameResult(fix, point, seconds, tuple(dets), image)
+    with per_frame_threads():   # see threads.py
+        bar = progress_bar(frames, desc="kr-locate", unit="frame", total=total, disable=not progress)
+        locked, status, heading = 0, "nofix", None
+        for row, image in bar:
+            start = time.perf_counter()
+            displacement = odometry.measure(image, row) if odometry is not None else None
+            odometry_s = time.perf_counter() - start
+            if odometry is not None and odometry.heading_deg is not None:
+                heading = odometry.heading_deg   # this frame's, turned on from the last one's
+            near = track.predict(row.time_s) if status in ("lock", "coast") else None
+            if near is not None:
+                prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
+            else:
+                prior = init if locked == 0 else None
+            fix, dets, seconds = _locate(localizer, detections, frame_name(row.frame), image, row, prior)
+            if odometry is not None:
+                seconds["odometry"] = odometry_s
+            start = time.perf_counter()
+            measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
+            state = track.step(row.time_s, measurement, displacement)
+            seconds["filter"] = time.perf_counter() - start
+            if odometry is not None and state.accepted and math.isfinite(fix.heading_deg):
+                odometry.anchor(fix.heading_deg)
+            point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
+                                         (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers,
+                                         sources=_sources(localizer, fix, state))
+            status, heading = point.status, point.heading_deg
+            locked += status == "lock"
+            bar.set_postfix(locked=locked)
+            yield FrameResult(fix, point, seconds, tuple(dets), image)
 
 
 def _sources(localizer: Localizer, fix: Fix, state) -> str:
     """What the filter took in this frame, '+'-joined: the fix's kind and/or "odometry"."""
     kind = "keypoints" if fix.model.startswith("keypoints-") else localizer.source
     return "+".join([kind] * state.accepted + ["odometry"] * state.moved)
-
-
-def _read_ahead(flight: Flight, rows: Iterable[TelemetryRow]) -> Iterator[tuple[TelemetryRow, np.ndarray]]:
-    """Each row with its frame, the next frame read and decoded in a thread meanwhile (one
-    ahead only: a slow consumer never piles frames up)."""
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="kr-read") as pool:
-        pending = None
-        for row in rows:
-            future = pool.submit(flight.read_frame, row.frame)
-            if pending is not None:
-                yield pending[0], pending[1].result()
-            pending = (row, future)
-        if pending is not None:
-            yield pending[0], pending[1].result()
 
 
 def _locate(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row, prior: Prior | None
