@@ -534,17 +534,22 @@ def speed_section(work: Path) -> list[str]:
         commit = subprocess.run(["git", "-C", baseline, "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True, check=True).stdout.strip()
         paths = {f"before: {commit}": Path(baseline) / ".venv" / "bin", **paths}
-    rows, dictionaries = [], {}
+    rows, dictionaries, steps = [], {}, Steps()
+    index = work / "map_index.npz"
+    if not index.exists():   # built once, apart: neither path's kr-map is timed building it
+        kr("kr-index", str(ref_map), "-o", str(index))
 
     def locate(flight: str, *options: str, scripts: Path, busy: bool = False, env: dict | None = None) -> dict:
-        with _BusyCore() if busy else contextlib.nullcontext(), _environment(env or {}):
+        with steps.step(f"kr-locate {flight} {' '.join(options[::2])} {scripts} busy={busy} {env or ''}"), \
+                _BusyCore() if busy else contextlib.nullcontext(), _environment(env or {}):
             return kr("kr-locate", str(setup / flight), *options, "-o", str(work / f"speed_{flight}.csv"),
                       "--truth", str(setup / flight / "truth.csv"), "--overwrite", scripts=scripts)
 
     for i, (path, scripts) in enumerate(paths.items()):
         dictionaries[path] = work / f"speed_fp1_{i}.json"
-        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(work / "map_index.npz"),
-               "-o", str(dictionaries[path]), "--overwrite", scripts=scripts)
+        with steps.step(f"kr-map {path}"):
+            m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index),
+                   "-o", str(dictionaries[path]), "--overwrite", scripts=scripts)
         rows.append(f"| kr-map, 172 frames | {path} | quiet | " + ", ".join(f"{k} {v:.1f} s" for k, v in
                     m["stage_seconds"].items()) + f" | {m['fps']:.2f} | {m['identities']} identities |")
     variants = [(path, scripts, {}) for path, scripts in paths.items()]

@@ -155,7 +155,7 @@ def gate_problem(hom: np.ndarray, reg: Registration, expected: Expected, config:
     cfg = config
     ratio = reg.inliers / max(reg.matches, 1)
     if ratio < cfg.min_inlier_ratio:
-        return f"{reg.inliers} of {reg.matches} matches agree ({ratio:.0%} < {cfg.min_inlier_ratio:.0%})"
+        return f"{reg.inliers} of {reg.matches} matches agree ({ratio:.1%} < {cfg.min_inlier_ratio:.1%})"
     min_coverage = cfg.min_coverage if reg.mode == "cold" else cfg.min_track_coverage
     if reg.coverage < min_coverage:
         return f"inliers span {reg.coverage:.0%} of the frame < {min_coverage:.0%}"

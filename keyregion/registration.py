@@ -78,9 +78,10 @@ class RegistrarConfig:
     part's singular values within x`max_anisotropy` of each other, and, where the telemetry has
     a compass heading, the frame's rotation within `max_heading_error_deg` of it (None: unchecked).
     True registrations measured (SIFT, simulator 300 ft and ilkeston cross-line): inlier ratio
-    down to 8 % (3 % for XFeat, whose mutual nearest neighbours are not ratio-tested: the limit
-    is the engine's weakest), RMS up to 1.8 px, singular values within x1.05, rotation within
-    13 deg of the compass. The two that came out x1.14 and x1.17 (a 25-30 deg tilt no airframe here flies)
+    down to 8 % (1 % for an XFeat cold start, whose mutual nearest neighbours are not
+    ratio-tested: 24 of 2 449 on the simulator's 300 ft flight; the limit, 0.5 %, is below the
+    weakest engine's), RMS up to 1.8 px, singular values within x1.05, rotation within 13 deg of
+    the compass. The two that came out x1.14 and x1.17 (a 25-30 deg tilt no airframe here flies)
     were fits whose perspective terms were unpinned (14 and 38 inliers on 6-17 % of the frame),
     their decomposed camera 37 m and 10 m off: x1.1 refuses them. Where the intrinsics are known
     (`pose_problem`), the camera decomposed from the fit must also be within `max_tilt_deg` of the
@@ -115,7 +116,7 @@ class RegistrarConfig:
     scale_tolerance: float = 1.5
     max_aspect_change: float = 1.3
     max_corner_deviation_deg: float = 25.0
-    min_inlier_ratio: float = 0.02
+    min_inlier_ratio: float = 0.005
     max_rmse_px: float = 2.5
     max_anisotropy: float = 1.1
     max_heading_error_deg: float | None = 30.0

@@ -72,6 +72,15 @@ def test_no_frame_shift_from_too_few_cars_or_an_even_row():
     assert frame_shift(row[1:-1], row, 6.0, 0.75) is None
 
 
+def test_an_even_row_is_shifted_as_the_prediction_says_when_only_one_equal_fit_lies_near_it():
+    row = np.array([[2.6 * i, 0.0] for i in range(10)])
+    seen = row[1:-1] + np.array([0.3, 0.2])   # the prediction 0.36 m off; one space on fits as well
+    shift = frame_shift(seen, row, 6.0, 0.75, prior_m=1.5)
+    assert shift == pytest.approx([-0.3, -0.2], abs=1e-9)
+    # a prediction too loose to tell the spaces apart decides nothing
+    assert frame_shift(seen, row, 6.0, 0.75, prior_m=3.0) is None
+
+
 def test_memory_recalls_each_car_where_it_was_and_nothing_when_unsure():
     rng = np.random.default_rng(3)
     before = parking_lot(rng)

@@ -38,7 +38,7 @@ def test_the_gate_passes_a_camera_view_that_agrees_with_the_compass():
 
 
 @pytest.mark.parametrize("hom, fields, expected, words", [
-    (GOOD, {"inliers": 12, "matches": 1000}, Expected(0.9), "matches agree"),
+    (GOOD, {"inliers": 12, "matches": 4000}, Expected(0.9), "matches agree"),
     (GOOD, {"reprojection_rmse_px": 2.9}, Expected(0.9), "RMS"),
     (GOOD @ np.diag([3.0, 0.3, 1.0]), {}, Expected(0.9), "ill-conditioned"),      # squashed: no camera view
     (GOOD @ np.diag([1.0, 1e-9, 1.0]), {}, Expected(0.9), "ill-conditioned"),     # rank-deficient

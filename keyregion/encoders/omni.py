@@ -148,12 +148,13 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     def _batches(self, images: np.ndarray, dtype: type = np.float32) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
         """Per batch: its images and layer → n×P×C activations (with `half_turn="both"`, P covers both turns);
         float64 for fitting (ICA's whitening), float32 for encoding (the backbone's own precision)."""
+        ranges = getattr(self, "activation_ranges_", None)
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
-            views = [chunk, chunk[:, ::-1, ::-1]] if self.half_turn == "both" else [chunk]
-            ranges = getattr(self, "activation_ranges_", None)
-            taps = [self.network.tap(np.ascontiguousarray(v), self.tapped, ranges) for v in views]
-            yield chunk, {name: torch.cat([t[name].permute(0, 2, 3, 1).flatten(1, 2) for t in taps], dim=1)
+            # both turns in one backbone call: one ONNX Runtime run a batch, not two (~15 % of encoding)
+            views = np.concatenate([chunk, chunk[:, ::-1, ::-1]]) if self.half_turn == "both" else chunk
+            taps = self.network.tap(np.ascontiguousarray(views), self.tapped, ranges)
+            yield chunk, {name: torch.cat(taps[name].permute(0, 2, 3, 1).flatten(1, 2).split(len(chunk)), dim=1)
                           .numpy().astype(dtype, copy=False) for name in self.tapped}
 
     # -- fitting ----------------------------------------------------------------------------
