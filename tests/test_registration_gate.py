@@ -182,6 +182,17 @@ def test_the_keypoint_localizer_gives_no_fix_when_the_compass_disagrees(world):
     assert not refused.ok and "compass" in refused.reason and math.isnan(refused.e)
 
 
+def test_a_fix_refused_for_the_imus_tilt_does_not_become_the_trackers_prior(world):
+    image, matcher, index = world
+    height = 100.0
+    fx = height / (0.9 * MAP_GSD)
+    camera = Intrinsics(FRAME_W, FRAME_H, fx, fx, FRAME_W / 2, FRAME_H / 2)
+    frame = _warp(image, _true_homography((400.0, 380.0), 30.0, 0.9, perspective=(0.0, 0.0)))
+    localizer = KeypointLocalizer(_map(image), IndexRegistrar(index, matcher), camera)
+    refused = localizer.locate(frame, [], TelemetryRow(0, 0.0, alt_m=height, heading_deg=30.0, pitch_deg=40.0))
+    assert not refused.ok and "off nadir" in refused.reason and localizer.tracker.prior is None
+
+
 @pytest.mark.parametrize("tilt_deg, pitch_deg, passes", [(3.0, None, True), (24.0, None, False), (24.0, 20.0, True)])
 def test_a_fit_that_puts_the_camera_far_from_the_imus_attitude_is_refused(tilt_deg, pitch_deg, passes):
     reason = pose_problem(CameraFix(0.0, 0.0, 90.0, tilt_deg), GATE, roll_deg=0.0, pitch_deg=pitch_deg)
