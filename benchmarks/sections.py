@@ -781,7 +781,8 @@ def scale_section(work: Path) -> list[str]:
     keys = list(rows[0])
     lines += ["", "k-NN over simulated views (`python -m keyregion.bench.knn fp1.json`: each identity perturbs one "
               "real view, 4 views each; exact search against faiss's inverted lists). 10⁶ identities (4·10⁶ "
-              f"views of {real.shape[1]} floats) was not run on this 24 GB machine.", "",
+              f"views of {real.shape[1]} floats, 15 GB) does not fit this 24 GB machine as floats: see the compact "
+              "k-NN section below.", "",
               "| " + " | ".join(keys) + " |", "|---" * len(keys) + "|",
               *("| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows)]
     lines += ["", "kr-map on Dask: Flight Path #1 with the dictionary's own encoder (`kr-map fp1_300ft --map "
@@ -798,12 +799,111 @@ def scale_section(work: Path) -> list[str]:
     return lines + [""]
 
 
+def knn_section(work: Path) -> list[str]:
+    """#17: the compact k-NN path up to 10⁶ identities (simulated views, never all held as floats)."""
+    from keyregion.bench.knn import compact
+    from keyregion.dictionary import IdentityDictionary
+
+    steps, dictionary = Steps(), IdentityDictionary.load(fp1_dictionary(work))
+    real, _ = dictionary.descriptors()
+    density = len(dictionary.identities) / dictionary.summary()["area_m2"]
+    rows = []
+    for n in (1_000, 10_000, 1_000_000):
+        with steps.step(f"compact k-NN, {n} identities"):
+            rows += compact(real, n, density)
+    return knn_lines(rows, density)
+
+
+def knn_lines(rows: list[dict], density: float) -> list[str]:
+    """The compact k-NN section from `compact`'s rows."""
+    from keyregion.bench.knn import SHORT_CODE
+
+    keys, last = list(rows[0]), rows[-1]
+    held = last["views"] * (last["bytes a view"] + SHORT_CODE + 8) / 1e9
+    return ["## Scale: compact k-NN to 10⁶ identities (#17)", "",
+            f"Machine: {machine()}. `python -m keyregion.bench.knn fp1.json --compact 1000,10000,1000000` "
+            "(`python benchmarks/run.py docs/BENCHMARKS.md --only knn`): simulated views (4 an identity, perturbed "
+            "from Flight Path #1's real ones), never all held as floats: each view as the dictionary's 240-byte "
+            "product-quantization code, a cold start shortlisting 200 views from faiss inverted lists of "
+            f"{SHORT_CODE}-byte codes (16 lists probed) and ranking them by their codes; once locked, only the views "
+            f"of identities within 80 m of the position (at Flight Path #1's density, {density:.4f} identities/m²) "
+            "decoded and searched exactly. Recall@5 is against exact search over the float views (streamed again, "
+            "for 200 queries); 'own identity' is how often the 5-NN vote names the identity the query is a view of "
+            "('exact': with the float views). Peak memory is the whole process's (Python, torch, the product "
+            f"quantizer's training and the benchmark's own buffers included); the index itself holds {held:.2f} GB "
+            f"at {last['identities']:,} identities (per view its code, its shortlist code and an 8-byte id).", "",
+            "Simulated identities are perturbations of Flight Path #1's real ones (about 750), so past about 10⁴ most "
+            "of them are near-twins of others from the same real parent: even exact search names the query's own "
+            "identity less and less often ('own identity (exact)'), and recall@5 then measures the order among "
+            "twins. The scaling of time and memory is what this table shows; the re-identification figures at "
+            "10⁶ need 10⁶ real cars.", "",
+            "| " + " | ".join(keys) + " |", "|---" * len(keys) + "|",
+            *("| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows), ""]
+
+
+CITY = (2, 2)   # districts: about 2 400 identities; 4 x 4 (12 000) would take this machine about 80 min
+
+
+def city_section(work: Path) -> list[str]:
+    """#17 with the real pipeline: a simulated city mapped on Dask into tiles, and a later flight localized
+    against the whole city's tiles and against its own district's dictionary."""
+    setup, steps = paper_setup(work), Steps()
+    encoder, city, tiles = fp1_dictionary(work), work / "city", work / "city_tiles"
+    grid = f"{CITY[0]}x{CITY[1]}"
+    with steps.step(f"kr-sim city {grid}"):
+        made = kr("kr-sim", "city", str(city), "--districts", grid, "--fps", "0.5")
+    with steps.step("kr-map the city, 2 Dask workers"):
+        m = kr("kr-map", *made["flights"], "--georef", "telemetry", "--encoder-from", str(encoder), "--workers", "2",
+               "--tile-m", "100", "-o", str(tiles))
+    count, size = len(json.loads((tiles / "manifest.json").read_text())["tiles"]), folder_mb(tiles) * 1e6
+    centre = f"r{CITY[0] // 2}c{CITY[1] // 2}"
+    later, own = work / "city_later", work / "city_district.json"
+    with steps.step(f"a later flight over {centre}, and its district alone"):
+        kr("kr-sim", "flight", str(city / centre / "world"), str(later), "--path", "meander", "--area-m", "240",
+           "--moved", "0.05", "--removed", "0.03", "--added", "0.03", "--seed", "2")
+        alone = kr("kr-map", str(city / centre / "map0"), "--georef", "telemetry", "--encoder-from", str(encoder),
+                   "-o", str(own))
+    rows = []
+    for label, dictionary, identities in ((f"district {centre} alone", own, alone["identities"]),
+                                          (f"the whole city, {count} tiles of 100 m", tiles, m["identities"])):
+        with steps.step(f"kr-locate against {label}"):
+            t = kr("kr-locate", str(later), "--dictionary", str(dictionary), "--mode", "key-region",
+                   "-o", str(work / "city_track.csv"), "--truth", str(later / "truth.csv"), "--overwrite")
+        st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
+        rows.append(f"| {label} | {identities} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | "
+                    f"{t['median_error_m']:.2f} m | {t['wrong_locks']} | {st['match']:.1f} / {st['pose']:.1f} | "
+                    f"{t['fps']:.2f} |")
+    preview = cv2.resize(cv2.imread(str(city / "preview.png")), (800, 800), interpolation=cv2.INTER_AREA)
+    if not cv2.imwrite(str(IMG / "city_preview.jpg"), preview, [cv2.IMWRITE_JPEG_QUALITY, 85]):   # a photo: 1.3 MB as PNG
+        raise OSError(f"could not write {IMG / 'city_preview.jpg'}")
+    return ["## Scale: a simulated city, mapped on Dask and localized in (#17)", "",
+            f"Machine: {machine()}. `python benchmarks/run.py docs/BENCHMARKS.md --only city`. A city of "
+            f"{made['districts']} districts of 500 m (`kr-sim city city --districts {grid} --fps 0.5`: "
+            f"{made['area_km2']} km², {made['cars']} parked cars, one mapping flight each at 300 ft), written one "
+            "district at a time, then mapped in one run (`kr-map city/*/map0 --georef telemetry --encoder-from "
+            "fp1.json --workers 2 --tile-m 100 -o city_tiles`: a LocalCluster of 2 single-thread workers, the "
+            "Omni-Modeler of Flight Path #1's dictionary, each flight's camera attitude self-calibrated from its "
+            "overlaps):", "",
+            "| districts | flights | frames | identities | tiles | bytes on disk | per identity | seconds | frames/s |",
+            "|---|---|---|---|---|---|---|---|---|",
+            f"| {made['districts']} | {len(made['flights'])} | {m['frames']} | {m['identities']} | {count} | "
+            f"{size:,.0f} | {size / max(m['identities'], 1) / 1e3:.1f} kB | {m['seconds']:.0f} | "
+            f"{m['frames'] / m['seconds']:.2f} |", "",
+            f"A later flight over district {centre} (Flight Path #2's meander at 300 ft, 5 % of the cars moved, 3 % "
+            "gone, 3 % new), `kr-locate --mode key-region` from a cold start, against its district's dictionary "
+            "alone and against the whole city's tiles (kr-locate keeps the tiles around its estimate once locked; "
+            "median ms per frame):", "",
+            "| dictionary | identities | lock rate | mean error | median error | wrong locks | match / pose ms | "
+            "frames/s |", "|---|---|---|---|---|---|---|---|", *rows, "",
+            "![the simulated city](img/city_preview.jpg)", ""]
+
+
 SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pipeline": pipeline_section,
             "robustness": robustness_section, "reid": reid_section, "mavlink": mavlink_section,
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
             "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section,
-            "scale": scale_section}
+            "scale": scale_section, "knn": knn_section, "city": city_section}
 
 
 def main(target: str, only: list[str]) -> None:

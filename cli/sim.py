@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from keyregion.sim.city import CityConfig, write_city
 from keyregion.sim.fly import FEET, FlightConfig, simulate_flight
 from keyregion.sim.paper import make_paper_setup
 from keyregion.sim.paths import PATHS
@@ -14,6 +15,19 @@ from keyregion.sim.world import PAPER_SITE, WorldConfig, load_world, make_world,
 from ._common import entry_point, json_option, overwrite_option, quiet_option, report
 
 _defaults = FlightConfig()
+
+
+def world_options(command):
+    """The options a world is rendered with (`kr-sim world`, and every district of `kr-sim city`), and the output's."""
+    for option in reversed([
+        click.option("--gsd", default=0.05, show_default=True,
+                     help="Flight-day ground resolution (m/px); finer than any frame."),
+        click.option("--map-gsd", default=0.15, show_default=True, help="Reference map resolution (m/px), satellite-like."),
+        click.option("--lat", default=PAPER_SITE[0], show_default=True, help="Latitude of the centre."),
+        click.option("--lon", default=PAPER_SITE[1], show_default=True, help="Longitude of the centre."),
+        overwrite_option, quiet_option, json_option]):
+        command = option(command)
+    return command
 
 
 @click.group(help=__doc__)
@@ -25,13 +39,7 @@ def sim() -> None:
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Layout, cars and textures all follow from it.")
 @click.option("--size-m", default=500.0, show_default=True, help="Side of the square world (m).")
-@click.option("--gsd", default=0.05, show_default=True, help="Flight-day ground resolution (m/px); finer than any frame.")
-@click.option("--map-gsd", default=0.15, show_default=True, help="Reference map resolution (m/px), satellite-like.")
-@click.option("--lat", default=PAPER_SITE[0], show_default=True, help="Latitude of the world centre.")
-@click.option("--lon", default=PAPER_SITE[1], show_default=True, help="Longitude of the world centre.")
-@overwrite_option
-@quiet_option
-@json_option
+@world_options
 def world(out, seed, size_m, gsd, map_gsd, lat, lon, overwrite, quiet, as_json) -> None:
     """Write a world folder: OUT/world.json, OUT/ground.tif, OUT/map.tif (another day), previews."""
     config = WorldConfig(seed=seed, size_m=size_m, gsd_m=gsd, map_gsd_m=map_gsd, lat=lat, lon=lon)
@@ -103,6 +111,36 @@ def paper(out, seed, with_blur, overwrite, quiet, as_json) -> None:
              f"  world: {summary['world']['cars']} cars, map {summary['world']['reference_cars']} other-day cars"]
     lines += [f"  {name}: {f['frames']} frames, {f['path']} at {f['altitude_m']:.1f} m" for name, f in summary["flights"].items()]
     report(summary, as_json, lines)
+
+
+def _grid(ctx, param, value: str) -> tuple[int, int]:
+    rows, sep, cols = value.lower().partition("x")
+    if not (sep and rows.isdigit() and cols.isdigit()):
+        raise click.BadParameter(f"{value!r} is not ROWSxCOLS, e.g. 4x4")
+    return int(rows), int(cols)
+
+
+@sim.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--districts", default="2x2", show_default=True, callback=_grid,
+              help="ROWSxCOLS districts, each a world of --district-m with its own mapping flights.")
+@click.option("--district-m", default=500.0, show_default=True, help="Side of a district (m).")
+@click.option("--flights", "flights_per_district", type=click.IntRange(0, 10), default=1, show_default=True,
+              help="Mapping flights a district (the same lawnmower, other sensor noise).")
+@click.option("--fps", default=1.0, show_default=True, help="Mapping flights' frame rate (0.5: half the frames).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@world_options
+def city(out, districts, district_m, flights_per_district, fps, seed, gsd, map_gsd, lat, lon, overwrite, quiet,
+         as_json) -> None:
+    """A city: OUT/city.json, OUT/preview.png, and a world with its mapping flights per district (OUT/rRcC/),
+    written one district at a time (map them all with `kr-map OUT/*/map* --georef telemetry`)."""
+    config = CityConfig(rows=districts[0], cols=districts[1], district_m=district_m,
+                        flights_per_district=flights_per_district, fps=fps, seed=seed, gsd_m=gsd, map_gsd_m=map_gsd,
+                        lat=lat, lon=lon)
+    summary = write_city(config, out, overwrite=overwrite, progress=not quiet)
+    report(summary, as_json, [f"city {out}: {summary['districts']} districts, {summary['area_km2']} km², "
+                              f"{summary['cars']} cars, {len(summary['flights'])} mapping flights "
+                              f"({summary['seconds']} s)"])
 
 
 main = entry_point(sim, "kr-sim")

@@ -72,6 +72,12 @@ class FilterConfig:
       fixes, is taken to be wrong (locked onto a bad fix, or lost the vehicle) and it
       re-initialises on the next rejected fix. Equal to `coast_s`: once the track would have
       lapsed to `nofix` anyway, persistent fixes deserve trust.
+    - `reacquire_fixes` (3): sooner than that, this many successive rejected fixes that agree
+      with each other (each within the gate of a fresh track through the ones before it)
+      restart the track on them. A video at 10 frames/s that drops frames in a turn leaves the
+      constant-velocity prediction wrong, not the fixes, and 3 s would be 30 frames lost;
+      scattered wrong locks do not agree with each other, and a new track needs two fixes to
+      know its velocity, so the third is the first that can be checked. 0 turns it off.
     - `odometry_coast_s` (30.0): how long odometry (`Displacement`) alone may carry the track
       after the last fix, as long as it keeps coming (a gap longer than `coast_s` ends it). Its
       error grows with the distance flown (about 1 % of it, plus the heading's share), so 30 s at
@@ -90,6 +96,7 @@ class FilterConfig:
     gate_chi2: float = 13.82
     min_gate_m: float = 10.0
     reacquire_s: float = 3.0
+    reacquire_fixes: int = 3
     odometry_coast_s: float = 30.0
     odometry_gate_chi2: float = 13.82
 
@@ -101,6 +108,9 @@ class FilterConfig:
         _positive("min_gate_m", self.min_gate_m, allow_zero=True)
         _positive("reacquire_s", self.reacquire_s, allow_zero=True)
         _positive("odometry_coast_s", self.odometry_coast_s, allow_zero=True)
+        if isinstance(self.reacquire_fixes, bool) or not isinstance(self.reacquire_fixes, int) or \
+                self.reacquire_fixes < 0 or self.reacquire_fixes == 1:
+            raise InputError(f"reacquire_fixes must be 0 (off) or a whole number >= 2, got {self.reacquire_fixes!r}")
         _positive("odometry_gate_chi2", self.odometry_gate_chi2, allow_inf=True)
 
 
@@ -197,6 +207,7 @@ class TrackFilter:
         self._last_lock: float | None = None
         self._last_support: float | None = None   # the last fix, or odometry carried on from it
         self._rejecting_since: float | None = None
+        self._rejected: list[tuple[float, Measurement]] = []   # successive rejected fixes, the newest last
         self._heading: float | None = None
 
     def _check_time(self, time_s: float, strict: bool) -> float:
@@ -249,6 +260,34 @@ class TrackFilter:
         self._kf = kf
         self._heading = m.heading_deg
 
+    def _replay(self, fixes: list[tuple[float, Measurement]]) -> bool:
+        """Start a track on `fixes` (time order) as if they had come alone; False, and the
+        track as it was, when one of them fails the chi-square gate of the fresh track."""
+        kept = self._kf, self._heading
+        self._start(fixes[0][1])
+        for (t0, _), (t1, m) in zip(fixes, fixes[1:]):
+            f, q = self._motion(t1 - t0)
+            self._kf.predict(F=f, Q=q)
+            y = np.array([m.e, m.n]) - self._kf.x[:2]
+            if float(y @ np.linalg.solve(self._kf.P[:2, :2] + np.eye(2) * m.sigma_m**2, y)) > self.config.gate_chi2:
+                self._kf, self._heading = kept
+                return False
+            self._kf.update(np.array([m.e, m.n]), R=np.eye(2) * m.sigma_m**2)
+            self._heading = m.heading_deg if m.heading_deg is not None else self._heading
+        return True
+
+    def _reacquired(self, time_s: float, m: Measurement) -> bool:
+        """Whether a rejected fix restarts the track (`reacquire_s`, `reacquire_fixes`); it is
+        kept among the successive rejected ones either way."""
+        n = self.config.reacquire_fixes
+        self._rejected = [*self._rejected, (time_s, m)][-max(n, 1):]
+        if self._rejecting_since is None:
+            self._rejecting_since = time_s
+        elif time_s - self._rejecting_since >= self.config.reacquire_s:
+            self._start(m)
+            return True
+        return n > 0 and len(self._rejected) == n and self._replay(self._rejected)
+
     def _lapsed(self, time_s: float) -> bool:
         """Whether the track has already said nofix: no fix for `coast_s`, or odometry alone for
         longer than `odometry_coast_s` (or with a gap of `coast_s`)."""
@@ -300,15 +339,12 @@ class TrackFilter:
                 elif measurement.trusted:
                     self._start(measurement)
                     accepted = True
-                elif self._rejecting_since is None:
-                    self._rejecting_since = time_s
-                elif time_s - self._rejecting_since >= self.config.reacquire_s:
-                    self._start(measurement)
-                    accepted = True
+                else:
+                    accepted = self._reacquired(time_s, measurement)
         self._time = time_s
         if accepted:
             self._last_lock = self._last_support = time_s
-            self._rejecting_since = None
+            self._rejecting_since, self._rejected = None, []
             status = "lock"
         elif moved:
             self._last_support = time_s

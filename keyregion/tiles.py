@@ -225,8 +225,9 @@ class TiledDictionary:
         return region
 
     def centers_latlon(self) -> np.ndarray:
-        """N×2 [lat, lon] of every identity, read tile by tile past the cache (a track's picture)."""
-        parts = [self._read(t).centers_latlon() for t in self.tiles.values()]
+        """N×2 [lat, lon] of every identity (a track's picture): the loaded tiles' and, read past the
+        cache, the others'."""
+        parts = [(self._cache[k] if k in self._cache else self._read(t)).centers_latlon() for k, t in self.tiles.items()]
         return np.concatenate(parts) if parts else np.zeros((0, 2))
 
     @property

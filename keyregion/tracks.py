@@ -25,7 +25,7 @@ from .geo import ground_distance_m
 STATUSES = ("lock", "coast", "nofix")
 SOURCES = ("key-region", "keypoints", "odometry")
 TRACK_COLUMNS = ("frame", "time_s", "lat", "lon", "alt_m", "heading_deg", "status", "matches", "inliers", "error_m",
-                 "sigma_m", "ve_mps", "vn_mps", "sources")
+                 "sigma_m", "ve_mps", "vn_mps", "sources", "reason")
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,8 @@ class TrackPoint:
     accuracy); it is not a track CSV column, so a track read back from CSV has None.
     `sources` names what the filter took in at this frame, '+'-joined: `key-region`,
     `keypoints` (an accepted fix of that kind) and `odometry` (the motion since the last frame).
+    `reason` says why a frame took no fix in: the localizer's (too few matches, a gate's check)
+    or the filter's (a fix too far from its prediction); empty where a fix was accepted.
     """
 
     frame: int
@@ -55,6 +57,7 @@ class TrackPoint:
     vn_mps: float | None = None
     speed_sigma_mps: float | None = None
     sources: str = ""
+    reason: str = ""
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -79,7 +82,7 @@ def _cell(point: TrackPoint, column: str) -> str:
     value = getattr(point, column)
     if value is None:
         return ""
-    if column in ("status", "sources"):
+    if column in ("status", "sources", "reason"):
         return value
     if column in _INT_COLUMNS:
         return str(int(value))
@@ -101,6 +104,8 @@ def _parse(path: Path, line: int, column: str, text: str) -> int | float | str |
     if column == "status":
         if text not in STATUSES:
             raise InputError(f"{path}:{line}: status {text!r} is not one of {', '.join(STATUSES)}")
+        return text
+    if column == "reason":
         return text
     if column == "sources":
         if text and not set(text.split("+")) <= set(SOURCES):

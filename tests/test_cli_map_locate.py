@@ -223,6 +223,8 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
       "--mavlink-vision"], "profile autopilot or both"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--fallback", "sift"], "pass --map"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mode", "fused"], "fused mode needs"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,x"], "separated by commas"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,0"], "0.2 to 5"),
 ])
 def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):
     fill = {"flight": locate_flight_folder, "out": tmp_path / "t.csv", "missing": tmp_path / "nope",

@@ -10,7 +10,7 @@ import pytest
 from keyregion.camera import Pose, ground_to_image_homography
 from keyregion.cli.sim import main
 from keyregion.flight import Flight
-from keyregion.geo import ReferenceMap
+from keyregion.geo import LocalFrame, ReferenceMap
 from keyregion.sim.fly import simulate_flight
 from keyregion.sim.world import load_world
 
@@ -105,6 +105,9 @@ def test_flight_command_writes_a_flight_folder_and_json_summary(small_world, tmp
     (["flight", "{world}", "{out}", "--path", "spiral"], "spiral"),
     (["world", "{world}"], "already exists"),
     (["world", "{out}", "--size-m", "50"], "out of range"),
+    (["city", "{out}", "--districts", "3"], "ROWSxCOLS"),
+    (["city", "{out}", "--districts", "30x1"], "1 to 20 districts"),
+    (["city", "{out}", "--district-m", "300"], "at least 400 m"),
 ])
 def test_bad_arguments_exit_2_with_one_clear_line(argv, message, small_world, tmp_path, capsys):
     fill = {"world": small_world, "out": tmp_path / "out", "missing": tmp_path / "nowhere"}
@@ -133,3 +136,36 @@ def test_labels_give_each_visible_car_a_box_of_its_true_size(small_world, small_
                 sizes.append(max(x2 - x1, y2 - y1) / (car.length_m / gsd))
     assert len(sizes) > 10
     assert 0.8 < np.median(sizes) < 1.2  # the long side of the box is about the car's length
+
+
+CITY_ARGS = ["--districts", "1x2", "--district-m", "400", "--fps", "0.1", "--gsd", "0.2", "--map-gsd", "0.4", "-q"]
+
+
+def test_kr_sim_city_writes_districts_that_tile_a_grid_each_with_its_mapping_flight(tmp_path, capsys):
+    code, out, err = run(["city", tmp_path / "c", *CITY_ARGS, "--json"], capsys)
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    doc = json.loads((tmp_path / "c" / "city.json").read_text())
+    assert doc["format"] == "keyregion-city" and [d["name"] for d in doc["districts"]] == ["r0c0", "r0c1"]
+    assert summary["districts"] == 2 and summary["cars"] == sum(d["cars"] for d in doc["districts"]) > 100
+    city = LocalFrame(doc["config"]["lat"], doc["config"]["lon"])
+    centres = [city.to_enu(d["centre"]["lat"], d["centre"]["lon"]) for d in doc["districts"]]
+    assert np.allclose(centres, [(-200.0, 0.0), (200.0, 0.0)], atol=0.01)   # side by side, no overlap
+    layouts = set()
+    for d, (e0, n0) in zip(doc["districts"], centres):
+        world = load_world(tmp_path / "c" / d["world"])
+        layouts.add(json.dumps([lot.center for lot in world.scene.lots]))
+        (flight_dir,) = d["flights"]
+        flight = Flight.open(tmp_path / "c" / flight_dir)
+        e, n = city.to_enu(np.array([r.lat for r in flight.telemetry]), np.array([r.lon for r in flight.telemetry]))
+        assert np.all(np.abs(e - e0) < 200.0) and np.all(np.abs(n - n0) < 200.0)   # flown over its own district
+    assert len(layouts) == 2   # every district has a layout of its own
+    assert (tmp_path / "c" / "preview.png").stat().st_size > 10_000
+
+
+def test_the_same_city_config_gives_the_same_bytes(tmp_path, capsys):
+    for name in ("a", "b"):
+        assert run(["city", tmp_path / name, *CITY_ARGS, "--districts", "1x1", "--flights", "0"], capsys)[0] == 0
+    assert digest(tmp_path / "a" / "r0c0" / "world" / "map.tif") == digest(tmp_path / "b" / "r0c0" / "world" / "map.tif")
+    doc_a, doc_b = (json.loads((tmp_path / n / "city.json").read_text()) for n in ("a", "b"))
+    assert doc_a == doc_b

@@ -99,7 +99,7 @@ def test_gate_rejects_an_outlier_100_m_away_once_locked():
 
 
 def test_reacquires_after_persistent_rejection():
-    f = TrackFilter(FilterConfig(reacquire_s=3.0))
+    f = TrackFilter(FilterConfig(reacquire_s=3.0, reacquire_fixes=0))
     for t in range(15):
         f.step(float(t), Measurement(*truth(t), 1.5))
 
@@ -112,6 +112,36 @@ def test_reacquires_after_persistent_rejection():
     assert state.accepted and state.status == "lock"
     assert (state.e, state.n) == tuple(jumped(18.0))
     assert f.step(19.0, Measurement(*jumped(19.0), 1.5)).accepted
+
+
+def coast_through_a_turn(f: TrackFilter) -> list[tuple[float, np.ndarray]]:
+    """10 frames/s north at 20 m/s, then frames lost while the vehicle turns east: the
+    fixes after the gap, (time, true position), that the constant-velocity prediction misses."""
+    for k in range(15):
+        f.step(k / 10, Measurement(0.0, 2.0 * k, 0.4))
+    corner = np.array([0.0, 28.0])
+    return [(k / 10, corner + [2.0 * (k - 14), 0.0]) for k in range(22, 30)]
+
+
+def test_fixes_that_agree_with_each_other_restart_a_track_that_coasted_through_a_turn():
+    f = TrackFilter()
+    after = coast_through_a_turn(f)
+    states = [f.step(t, Measurement(*p, 0.4)) for t, p in after]
+    assert [s.accepted for s in states[:2]] == [False, False]   # 16 m and more off the prediction
+    assert all(s.accepted for s in states[2:])                  # the third agrees with the first two
+    assert np.allclose([states[-1].e, states[-1].n], after[-1][1], atol=0.5)
+    assert states[-1].ve == pytest.approx(20.0, abs=2.0)        # the new track knows its velocity
+
+
+def test_scattered_wrong_fixes_never_restart_the_track_before_reacquire_s():
+    f = TrackFilter()
+    for t in range(15):
+        f.step(float(t), Measurement(*truth(t), 1.5))
+    wrong = [[150.0, 80.0], [-120.0, 60.0], [90.0, -140.0], [-60.0, -110.0]]
+    for k, offset in enumerate(wrong):
+        state = f.step(15.0 + k * 0.5, Measurement(*(truth(15.0 + k * 0.5) + offset), 1.5))
+        assert not state.accepted and state.status == "coast"
+    assert np.allclose([state.e, state.n], truth(16.5), atol=2.0)
 
 
 def test_min_gate_radius_accepts_near_fixes_of_an_overconfident_filter():
@@ -149,7 +179,8 @@ def test_reset_forgets_the_track():
 
 
 @pytest.mark.parametrize("kwargs", [{"coast_s": -1.0}, {"gate_chi2": 0.0}, {"accel_sigma_mps2": float("nan")},
-                                    {"min_gate_m": float("inf")}, {"reacquire_s": "3"}])
+                                    {"min_gate_m": float("inf")}, {"reacquire_s": "3"},
+                                    {"reacquire_fixes": 1}, {"reacquire_fixes": 2.5}])
 def test_bad_config_is_an_input_error(kwargs):
     with pytest.raises(InputError):
         FilterConfig(**kwargs)

@@ -23,7 +23,7 @@ from keyregion.localization import (INIT_SIGMA_M, ChainConfig, FallbackLocalizer
                                     locate_flight, predicted_ground, rectified_offsets, solve_ground_pose,
                                     stage_seconds)
 from keyregion.localization import localizers as localizers_module
-from keyregion.registration import make_registrar
+from keyregion.registration import RegistrarConfig, make_registrar
 from tests.test_dictionary import ORIGIN, fake_encoder, source
 
 CAMERA = Intrinsics.from_fov(640, 480, 70.0)
@@ -538,6 +538,17 @@ def test_the_loop_starts_from_the_users_guess_then_asks_with_the_filters_predict
     assert stage_seconds(results)["register"] == 0.2
 
 
+def test_each_frame_without_a_fix_taken_in_says_why_in_the_track():
+    far = replace(KEYPOINT_FIX, e=103.0)   # 100 m off a track that stands still at (3, 4)
+    answers = iter([KEYPOINT_FIX] * 4 + [far, NO_CARS, KEYPOINT_FIX])
+    stub = StubLocalizer(KEYPOINT_FIX, "register", 0.1)
+    stub.locate = lambda *args, **kwargs: next(answers)
+    points = [r.point for r in locate_flight(stub_flight(7), stub, progress=False)]
+    assert [p.status for p in points] == ["lock"] * 4 + ["coast", "coast", "lock"]
+    assert points[4].reason.startswith("the filter's gate: 100.0 m") and points[5].reason == "2 cars in view"
+    assert all(p.reason == "" for p in points[:4] + points[6:])
+
+
 def test_the_loop_refuses_a_localizer_that_cannot_start_without_a_guess():
     stub = StubLocalizer(KEYPOINT_FIX, "register", 0.2)
     stub.needs_prior = True
@@ -567,6 +578,8 @@ def test_build_localizer_makes_the_localizer_the_mode_names(encoder_state, pipel
     assert fallback.fallback.frame == dictionary.local_frame()  # keypoint fixes in the dictionary's frame
     keypoints = build_localizer("sift", CAMERA, ref_map=ref_map)
     assert isinstance(keypoints, KeypointLocalizer) and keypoints.frame == ref_map.frame and not keypoints.needs_prior
+    scales = build_localizer("sift", CAMERA, ref_map=ref_map, registrar=RegistrarConfig(gsd_factors=(1.0, 0.8)))
+    assert scales.tracker.registrar.config.gsd_factors == (1.0, 0.8)   # kr-locate --gsd-factors 1,0.8
 
 
 # -- several frames behind one pose ------------------------------------------------------------------

@@ -94,13 +94,13 @@ def test_track_csv_round_trips_exactly(tmp_path):
     points = [TrackPoint(0, 0.25, "lock", 40.12345678, -83.87654321, 61.5, 271.25, 14, 9, 1.234, 2.5, 0.125, -9.875,
                          sources="key-region+odometry"),
               TrackPoint(1, 1.3, "coast", 40.1234, -83.8765, None, None, 0, 0, None, 6.75, 0.125, -9.875,
-                         sources="odometry"),
-              TrackPoint(2, 2.333333, "nofix")]
+                         sources="odometry", reason="the filter's gate: 16.2 m from its prediction"),
+              TrackPoint(2, 2.333333, "nofix", reason="6 inliers < 12; similarity: 5 inliers < 8")]
     path = write_track_csv(tmp_path / "track.csv", points)
     lines = path.read_text().splitlines()
     assert lines[0] == ",".join(TRACK_COLUMNS)
-    assert lines[1].endswith(",key-region+odometry")
-    assert lines[3] == "2,2.333333,,,,,nofix,0,0,,,,,"
+    assert lines[1].endswith(",key-region+odometry,")
+    assert lines[3] == "2,2.333333,,,,,nofix,0,0,,,,,,6 inliers < 12; similarity: 5 inliers < 8"
     assert read_track_csv(path) == points
     assert [p.name for p in tmp_path.iterdir()] == ["track.csv"]  # no temporary left behind
 

@@ -23,6 +23,7 @@ search, for recall, streams the blocks again, for a sample of the queries.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import resource
 import time
@@ -145,7 +146,7 @@ def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: i
     faiss.copy_array_to_vector(pq.centroids.ravel(), encoder.centroids)
     codes = np.empty((n_views, pq.subspaces), np.uint8)   # the dictionary's own codes
     asked = np.empty((queries, dim), np.float32)
-    for start, block, mine, wanted in [*first, *blocks]:
+    for start, block, mine, wanted in itertools.chain(first, blocks):   # one block in memory at a time
         index.add(block)
         codes[start * views:start * views + len(block)] = encoder.compute_codes(block)
         asked[mine] = wanted

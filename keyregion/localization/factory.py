@@ -8,7 +8,7 @@ from ..camera import Intrinsics
 from ..dictionary import IdentityDictionary
 from ..errors import InputError
 from ..geo import LocalFrame, ReferenceMap
-from ..registration import make_registrar, registrar_engines
+from ..registration import RegistrarConfig, make_registrar, registrar_engines
 from .config import LocateConfig
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer
 
@@ -34,12 +34,13 @@ def build_localizer(mode: str, camera: Intrinsics, *, dictionary: IdentityDictio
                     ref_map: ReferenceMap | None = None, index: str | Path | None = None,
                     config: LocateConfig = LocateConfig(), fallback: str | None = None,
                     engine_options: dict | None = None, backbone_weights: str | Path | None = None,
-                    progress: bool = False) -> Localizer:
+                    progress: bool = False, registrar: RegistrarConfig | None = None) -> Localizer:
     """The localizer for `mode`: key-region against `dictionary` (with a keypoint `fallback`
     engine against `ref_map` where too few cars are in view; `fused` is that with
     `FUSED_FALLBACK` unless another is named, the loop adding odometry), or a keypoint engine
     against `ref_map` (its map index saved at or read from `index`). `engine_options` are the
-    engine's flat options (e.g. ``{"weights": "loftr_outdoor.ckpt"}``). What is missing for the
+    engine's flat options (e.g. ``{"weights": "loftr_outdoor.ckpt"}``), `registrar` its search and
+    quality gate (`RegistrarConfig`, default its defaults). What is missing for the
     mode is an InputError that names the option."""
     if mode == FUSED:
         if dictionary is None or ref_map is None:
@@ -53,15 +54,16 @@ def build_localizer(mode: str, camera: Intrinsics, *, dictionary: IdentityDictio
         if fallback is None:
             return primary
         return FallbackLocalizer(primary, _keypoints(fallback, camera, ref_map, index, engine_options, progress,
-                                                     primary.frame))
+                                                     registrar, primary.frame))
     if mode not in registrar_engines():
         raise InputError(f"unknown mode {mode!r}; choose one of {', '.join(localizer_modes())}")
-    return _keypoints(mode, camera, ref_map, index, engine_options, progress)
+    return _keypoints(mode, camera, ref_map, index, engine_options, progress, registrar)
 
 
 def _keypoints(engine: str, camera: Intrinsics, ref_map: ReferenceMap | None, index: str | Path | None,
-               options: dict | None, progress: bool, frame: LocalFrame | None = None) -> KeypointLocalizer:
+               options: dict | None, progress: bool, config: RegistrarConfig | None = None,
+               frame: LocalFrame | None = None) -> KeypointLocalizer:
     if ref_map is None:
         raise InputError(f"{engine} keypoints match against a reference map: pass --map MAP")
-    registrar = make_registrar(engine, ref_map, index=index, options=options, progress=progress)
+    registrar = make_registrar(engine, ref_map, index=index, options=options, config=config, progress=progress)
     return KeypointLocalizer(ref_map, registrar, camera, frame)

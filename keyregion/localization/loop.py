@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -102,6 +102,7 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
             point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
                                          (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers,
                                          sources=_sources(localizer, fix, state))
+            point = replace(point, reason=_reason(fix, state))
             status, heading = point.status, point.heading_deg
             locked += status == "lock"
             bar.set_postfix(locked=locked)
@@ -112,6 +113,17 @@ def _sources(localizer: Localizer, fix: Fix, state) -> str:
     """What the filter took in this frame, '+'-joined: the fix's kind and/or "odometry"."""
     kind = "keypoints" if fix.model.startswith("keypoints-") else localizer.source
     return "+".join([kind] * state.accepted + ["odometry"] * state.moved)
+
+
+def _reason(fix: Fix, state) -> str:
+    """Why the frame took no fix in (empty where one was accepted)."""
+    if state.accepted:
+        return ""
+    if not fix.ok:
+        return fix.reason or "no fix"
+    if state.innovation_m is None:
+        return "not taken in by the filter"
+    return f"the filter's gate: {state.innovation_m:.1f} m from its prediction"
 
 
 def _locate(localizer: Localizer, detections: Detections | None, name: str, image: np.ndarray, row, prior: Prior | None
