@@ -167,10 +167,9 @@ def _flight_or_live(flight_path: Path | None, live: LiveSpec | None, flight_only
 @quiet_option
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, index_path, gsd_factors, weights_path,
-           output,
-           truth_path, k, prob_threshold, level_from_overlaps, chain_frames, focus, init_latlon, coast_s, mavlink_url,
-           mavlink_profile, mavlink_rate, mavlink_vision, realtime, dashboard_path, detector, detections_path,
-           backbone_weights, overwrite, quiet, as_json, live) -> None:
+           output, truth_path, k, prob_threshold, level_from_overlaps, chain_frames, focus, init_latlon, coast_s,
+           mavlink_url, mavlink_profile, mavlink_rate, mavlink_vision, realtime, dashboard_path, detector,
+           detections_path, backbone_weights, overwrite, quiet, as_json, live) -> None:
     _flight_or_live(flight_path, live, {"--realtime": realtime, "--level-from-overlaps": level_from_overlaps,
                                         "--detections": detections_path, "--dashboard": dashboard_path})
     output = output or Path(f"{Path(flight_path).name if live is None else 'live'}_track.csv")

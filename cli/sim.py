@@ -22,7 +22,8 @@ def world_options(command):
     for option in reversed([
         click.option("--gsd", default=0.05, show_default=True,
                      help="Flight-day ground resolution (m/px); finer than any frame."),
-        click.option("--map-gsd", default=0.15, show_default=True, help="Reference map resolution (m/px), satellite-like."),
+        click.option("--map-gsd", default=0.15, show_default=True,
+                     help="Reference map resolution (m/px), satellite-like."),
         click.option("--lat", default=PAPER_SITE[0], show_default=True, help="Latitude of the centre."),
         click.option("--lon", default=PAPER_SITE[1], show_default=True, help="Longitude of the centre."),
         overwrite_option, quiet_option, json_option]):

@@ -181,15 +181,16 @@ class FilterState:
     speed_sigma_mps: float | None = None
 
     def to_track_point(self, frame: int, local: LocalFrame, alt_m: float | None = None, matches: int = 0,
-                       inliers: int = 0, sources: str = "") -> TrackPoint:
+                       inliers: int = 0, sources: str = "", reason: str = "") -> TrackPoint:
         """The track record for `frame`, with the local position turned into WGS-84 by `local`."""
         if self.e is None or self.n is None:
-            return TrackPoint(frame, self.time_s, self.status, matches=matches, inliers=inliers, sources=sources)
+            return TrackPoint(frame, self.time_s, self.status, matches=matches, inliers=inliers, sources=sources,
+                              reason=reason)
         lat, lon = local.to_latlon(self.e, self.n)
         return TrackPoint(frame, self.time_s, self.status, lat=lat, lon=lon, alt_m=alt_m,
                           heading_deg=self.heading_deg, matches=matches, inliers=inliers,
                           sigma_m=self.sigma_m, ve_mps=self.ve, vn_mps=self.vn, speed_sigma_mps=self.speed_sigma_mps,
-                          sources=sources)
+                          sources=sources, reason=reason)
 
 
 class TrackFilter:
@@ -243,13 +244,21 @@ class TrackFilter:
         prediction = self.predict(time_s)
         return prediction is None or self._gate(measurement, *prediction)[0]
 
-    def _gate(self, m: Measurement, mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float]:
-        """(accepted, innovation distance in metres) of `m` against a prediction."""
+    def _gate(self, m: Measurement, mean: np.ndarray, cov: np.ndarray, min_gate_m: float | None = None
+              ) -> tuple[bool, float]:
+        """(accepted, innovation distance in metres) of `m` against a prediction: within the
+        chi-square gate, or within `min_gate_m` (default the config's) of it."""
         y = np.array([m.e, m.n]) - mean
-        s = cov + np.eye(2) * m.sigma_m**2
-        d2 = float(y @ np.linalg.solve(s, y))
+        d2 = float(y @ np.linalg.solve(cov + np.eye(2) * m.sigma_m**2, y))
         dist = float(np.hypot(*y))
-        return d2 <= self.config.gate_chi2 or dist <= self.config.min_gate_m, dist
+        near = self.config.min_gate_m if min_gate_m is None else min_gate_m
+        return d2 <= self.config.gate_chi2 or dist <= near, dist
+
+    def _update(self, m: Measurement) -> None:
+        """Fuse an accepted fix (and its heading, where it has one)."""
+        self._kf.update(np.array([m.e, m.n]), R=np.eye(2) * m.sigma_m**2)
+        if m.heading_deg is not None:
+            self._heading = m.heading_deg
 
     def _start(self, m: Measurement) -> None:
         kf = KalmanFilter(dim_x=4, dim_z=2)
@@ -268,12 +277,10 @@ class TrackFilter:
         for (t0, _), (t1, m) in zip(fixes, fixes[1:]):
             f, q = self._motion(t1 - t0)
             self._kf.predict(F=f, Q=q)
-            y = np.array([m.e, m.n]) - self._kf.x[:2]
-            if float(y @ np.linalg.solve(self._kf.P[:2, :2] + np.eye(2) * m.sigma_m**2, y)) > self.config.gate_chi2:
+            if not self._gate(m, self._kf.x[:2], self._kf.P[:2, :2], min_gate_m=0.0)[0]:
                 self._kf, self._heading = kept
                 return False
-            self._kf.update(np.array([m.e, m.n]), R=np.eye(2) * m.sigma_m**2)
-            self._heading = m.heading_deg if m.heading_deg is not None else self._heading
+            self._update(m)
         return True
 
     def _reacquired(self, time_s: float, m: Measurement) -> bool:
@@ -333,9 +340,7 @@ class TrackFilter:
             if measurement is not None:
                 accepted, innovation = self._gate(measurement, self._kf.x[:2], self._kf.P[:2, :2])
                 if accepted:
-                    self._kf.update(np.array([measurement.e, measurement.n]), R=np.eye(2) * measurement.sigma_m**2)
-                    if measurement.heading_deg is not None:
-                        self._heading = measurement.heading_deg
+                    self._update(measurement)
                 elif measurement.trusted:
                     self._start(measurement)
                     accepted = True

@@ -227,7 +227,8 @@ class TiledDictionary:
     def centers_latlon(self) -> np.ndarray:
         """N×2 [lat, lon] of every identity (a track's picture): the loaded tiles' and, read past the
         cache, the others'."""
-        parts = [(self._cache[k] if k in self._cache else self._read(t)).centers_latlon() for k, t in self.tiles.items()]
+        parts = [(self._cache[k] if k in self._cache else self._read(t)).centers_latlon()
+                 for k, t in self.tiles.items()]
         return np.concatenate(parts) if parts else np.zeros((0, 2))
 
     @property

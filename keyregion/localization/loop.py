@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -101,8 +101,7 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
                 odometry.anchor(fix.heading_deg)
             point = state.to_track_point(row.frame, localizer.frame, alt_m=row.alt_m if row.alt_m else
                                          (fix.height_m if fix.ok else None), matches=fix.matches, inliers=fix.inliers,
-                                         sources=_sources(localizer, fix, state))
-            point = replace(point, reason=_reason(fix, state))
+                                         sources=_sources(localizer, fix, state), reason=_reason(fix, state))
             status, heading = point.status, point.heading_deg
             locked += status == "lock"
             bar.set_postfix(locked=locked)
