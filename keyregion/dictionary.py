@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import jsonschema_rs
 from jsonschema import Draft202012Validator, ValidationError
 from scipy.spatial import cKDTree
 from shapely.geometry import MultiPoint, Point, Polygon
@@ -422,21 +423,37 @@ def schema() -> dict:
     return json.loads(files("keyregion").joinpath(SCHEMA_RESOURCE).read_text(encoding="utf-8"))
 
 
+class SchemaCheck:
+    """One schema, two validators: jsonschema-rs says in milliseconds whether a document is valid
+    (Flight Path #1's dictionary: 6 ms against jsonschema's 1.4 s, most of kr-locate's start-up and
+    of a tile's load); jsonschema then walks an invalid one for the problem, in the words of this
+    project's messages (`_schema_problem`)."""
+
+    def __init__(self, schema: dict) -> None:
+        self.schema = schema
+        self.reference = Draft202012Validator(schema)
+        self.fast = jsonschema_rs.validator_for(schema)
+
+    def check(self, doc: Any, root: list = ()) -> None:
+        """Raise DictionaryError naming the first problem in document order; `root`: where `doc` sits."""
+        errors = [] if self.fast.is_valid(doc) else list(self.reference.iter_errors(doc))
+        if errors:
+            raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path)), root))
+
+
 @lru_cache(maxsize=1)
-def _params_validator() -> Draft202012Validator:
-    return Draft202012Validator(schema()["$defs"]["encoder_params"])
+def _params_validator() -> SchemaCheck:
+    return SchemaCheck(schema()["$defs"]["encoder_params"])
 
 
 def check_encoder_params(params: Any, where: str = "encoder.params") -> None:
     """The Omni-Modeler's parameters against the schema: what `validate` checks of a file and what
     the encoder checks of itself (`OmniModeler._check`, `from_state`), so the two always agree."""
-    errors = list(_params_validator().iter_errors(params))
-    if errors:
-        raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path)), [where]))
+    _params_validator().check(params, [where])
 
 
 @lru_cache(maxsize=4)
-def _validator(version: int, encoder_checked: bool = False) -> Draft202012Validator:
+def _validator(version: int, encoder_checked: bool = False) -> SchemaCheck:
     """The schema for one version: its version branch (`allOf`) resolved, so that jsonschema walks the
     identities once, not twice, and version 1's descriptor items left to numpy (`_descriptor_rows`):
     jsonschema takes ~3 ms per 800 numbers."""
@@ -450,7 +467,7 @@ def _validator(version: int, encoder_checked: bool = False) -> Draft202012Valida
     fast["$defs"]["detection"]["properties"]["descriptor"] = {"$ref": f"#/$defs/{kind}"}
     if encoder_checked:   # a tile's, checked with its folder's manifest: ~20 ms a tile saved (Flight Path #1's)
         fast["properties"]["encoder"] = {"type": "object"}
-    return Draft202012Validator(fast)
+    return SchemaCheck(fast)
 
 
 def validate(doc: Any) -> None:
@@ -479,9 +496,7 @@ def _validated(doc: Any, encoder_checked: bool = False) -> np.ndarray:
     if version not in VERSIONS or type(version) is not int:   # before the schema, whose checks depend on it
         raise DictionaryError(f"version: {_describe(version)}, expected {_VERSIONS_TEXT}")
     _check_finite({k: v for k, v in doc.items() if k != "encoder"} if encoder_checked else doc, [])
-    errors = list(_validator(version, encoder_checked).iter_errors(doc))
-    if errors:
-        raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path))))
+    _validator(version, encoder_checked).check(doc)
     _check_semantics(doc, encoder_checked)
     return _descriptor_rows(doc)
 

@@ -33,10 +33,8 @@ from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
-from jsonschema import Draft202012Validator
 
-from .dictionary import (DictionaryError, Identity, IdentityDictionary, _enu, _schema_problem, _sort_key, merge,
-                         utc_now, validate)
+from .dictionary import DictionaryError, Identity, IdentityDictionary, SchemaCheck, _enu, merge, utc_now, validate
 from .fileio import atomic_folder, read_json, write_json
 
 FORMAT = "keyregion-tiled-dictionary"
@@ -345,6 +343,11 @@ def schema() -> dict:
     return json.loads(files("keyregion").joinpath(SCHEMA_RESOURCE).read_text(encoding="utf-8"))
 
 
+@lru_cache(maxsize=1)
+def _manifest_check() -> SchemaCheck:
+    return SchemaCheck(schema())
+
+
 def _check_manifest(doc: object) -> None:
     """The schema, the shared part as a dictionary without identities (the dictionary's own rules),
     then what neither says: ids, files and bounds that follow from the cells, totals that add up."""
@@ -354,9 +357,7 @@ def _check_manifest(doc: object) -> None:
     if isinstance(doc.get("version"), int) and doc["version"] > VERSION:
         raise DictionaryError(f"version: {doc['version']} is newer than this keyregion reads ({VERSION}): "
                               "upgrade keyregion")
-    errors = list(Draft202012Validator(schema()).iter_errors(doc))
-    if errors:
-        raise DictionaryError(_schema_problem(min(errors, key=lambda e: _sort_key(e.absolute_path))))
+    _manifest_check().check(doc)
     shared = IdentityDictionary(doc["source"], doc["detector"], doc["association"], doc["encoder"], [],
                                 doc["created"], doc["descriptor_dim"])
     validate(shared.to_json())

@@ -48,10 +48,14 @@ def write_video(path: Path, images, fps: float) -> None:
     writer.release()
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_ports(n: int) -> list[int]:
+    """n distinct free UDP ports: the sockets are held open together while the ports are picked, so
+    two calls in a row cannot be handed the same port (the kernel may reuse one just closed)."""
+    with contextlib.ExitStack() as stack:
+        sockets = [stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(n)]
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
 
 
 @pytest.fixture(scope="module")
@@ -242,10 +246,10 @@ def test_interpolation_and_unwrapping_are_plain_functions():
 
 
 def test_kr_locate_localizes_a_video_stream_with_live_autopilot_telemetry(live_flight, pipeline_world, tmp_path):
-    port, out = free_port(), tmp_path / "live.csv"
+    (port, out_port), out = free_ports(2), tmp_path / "live.csv"
     with autopilot(live_flight[1], port):
         code, stdout, err = run(kr_locate, live_args(live_flight, pipeline_world, port, out,
-                                                     "--mavlink", f"udpout:127.0.0.1:{free_port()}"))
+                                                     "--mavlink", f"udpout:127.0.0.1:{out_port}"))
     assert code == 0, err
     summary, live = summary_of(stdout), summary_of(stdout)["live"]
     assert live["frames_grabbed"] == VIDEO_FRAMES and live["ended"] == "the source ended"
@@ -276,7 +280,7 @@ def _interrupt_after_first_position(port: int, stop: threading.Event) -> None:
 
 
 def test_ctrl_c_ends_a_live_run_with_its_track_written(live_flight, pipeline_world, tmp_path):
-    port, out_port, out = free_port(), free_port(), tmp_path / "stopped.csv"
+    (port, out_port), out = free_ports(2), tmp_path / "stopped.csv"
     stop = threading.Event()
     watcher = threading.Thread(target=_interrupt_after_first_position, args=(out_port, stop), daemon=True)
     watcher.start()
@@ -312,7 +316,7 @@ def test_ctrl_c_ends_a_live_run_with_its_track_written(live_flight, pipeline_wor
 def test_kr_locate_bad_live_input_exits_2_with_one_line(args, message, live_flight, pipeline_world, tmp_path):
     video, _, _, camera = live_flight
     values = {"video": video, "camera": camera, "flight": camera.parent, "missing": tmp_path / "none.avi",
-              "port": free_port()}
+              "port": free_ports(1)[0]}
     argv = [a.format(**values) for a in args] + ["--mode", "sift", "--map", str(pipeline_world / "map.tif"),
                                                  "-o", str(tmp_path / "t.csv"), "-q"]
     code, _, err = run(kr_locate, argv)
