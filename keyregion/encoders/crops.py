@@ -51,22 +51,22 @@ def _axis_vector(weight: np.ndarray, xs: np.ndarray, ys: np.ndarray, tensor: tup
     Each term has the coherence of its own 2×2 tensor as length, so a clear blob or clear
     parallel edges outvote an unclear one; gradients run across the long axis, hence the minus.
     """
-    w = weight * foreground + 1e-12
-    t = w.sum()
-    mx, my = w @ xs / t, w @ ys / t
-    dx, dy = xs - mx, ys - my
-    a, b, c = w @ (dx * dx), w @ (dy * dy), w @ (dx * dy)
+    w = weight * foreground + np.float32(1e-12)
+    t = float(w.sum(dtype=np.float64))
+    mx, my = float(w @ xs) / t, float(w @ ys) / t
+    dx, dy = xs - np.float32(mx), ys - np.float32(my)
+    a, b, c = (float(w @ m) for m in (dx * dx, dy * dy, dx * dy))
     blob = complex(a - b, 2 * c) / (a + b + 1e-12)
-    a, b, c = (weight @ component for component in tensor)
+    a, b, c = (float(weight @ component) for component in tensor)
     edges = -complex(a - b, 2 * c) / (a + b + 1e-12)
     return blob + edges
 
 
-def _window(xs: np.ndarray, ys: np.ndarray, cx: float, cy: float, along: float, across: float,
-            theta: float) -> np.ndarray:
-    u = (xs - cx) * math.cos(theta) + (ys - cy) * math.sin(theta)
-    v = (ys - cy) * math.cos(theta) - (xs - cx) * math.sin(theta)
-    return np.exp(-u * u / (2 * along ** 2) - v * v / (2 * across ** 2))
+def _window(dx: np.ndarray, dy: np.ndarray, along: float, across: float, theta: float) -> np.ndarray:
+    """A Gaussian window over pixel offsets (`dx`, `dy`) from its centre, `along` the angle `theta`."""
+    cos, sin = np.float32(math.cos(theta)), np.float32(math.sin(theta))
+    u, v = dx * cos + dy * sin, dy * cos - dx * sin
+    return np.exp(u * u * np.float32(-0.5 / along ** 2) + v * v * np.float32(-0.5 / across ** 2))
 
 
 def long_axis_deg(patch: np.ndarray, box: tuple[float, float, float, float], refinements: int = 2) -> float:
@@ -81,22 +81,24 @@ def long_axis_deg(patch: np.ndarray, box: tuple[float, float, float, float], ref
     """
     x1, y1, x2, y2 = box
     h, w = patch.shape[:2]
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     inside = (xs >= x1) & (xs < x2) & (ys >= y1) & (ys < y2)
     rim = inside & ~((xs >= x1 + 2) & (xs < x2 - 2) & (ys >= y1 + 2) & (ys < y2 - 2))
     if rim.sum() < 8 or inside.sum() < 16:
         return 0.0
-    lab = cv2.cvtColor(cv2.GaussianBlur(patch, (3, 3), 0), cv2.COLOR_RGB2LAB).astype(np.float64)
+    # float32 throughout: 8-bit colours need no more, and it halves the cost of every crop
+    lab = cv2.cvtColor(cv2.GaussianBlur(patch, (3, 3), 0), cv2.COLOR_RGB2LAB).astype(np.float32)
     dist = np.linalg.norm(lab - np.median(lab[rim], axis=0), axis=2)
     foreground = np.maximum(dist - np.median(dist[rim]), 0.0) * inside
-    gx = cv2.Sobel(lab, cv2.CV_64F, 1, 0, ksize=3)  # colour gradients: a red car on grey asphalt
-    gy = cv2.Sobel(lab, cv2.CV_64F, 0, 1, ksize=3)  # has almost no brightness edge
+    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)  # colour gradients: a red car on grey asphalt
+    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)  # has almost no brightness edge
     tensor = tuple(np.einsum("ijk,ijk->ij", f, g).ravel() for f, g in ((gx, gx), (gy, gy), (gx, gy)))
     cx, cy, size = (x1 + x2) / 2, (y1 + y2) / 2, max(x2 - x1, y2 - y1)
     theta, along, across = 0.0, 0.3 * size, 0.3 * size
-    flat_x, flat_y, foreground = xs.ravel(), ys.ravel(), foreground.ravel()
+    flat_x, flat_y, foreground = xs.ravel(), ys.ravel(), foreground.ravel().astype(np.float32)
+    dx, dy = flat_x - np.float32(cx), flat_y - np.float32(cy)
     for _ in range(refinements + 1):
-        v = _axis_vector(_window(xs, ys, cx, cy, along, across, theta).ravel(), flat_x, flat_y, tensor, foreground)
+        v = _axis_vector(_window(dx, dy, along, across, theta), flat_x, flat_y, tensor, foreground)
         theta, along, across = 0.5 * math.atan2(v.imag, v.real), 0.45 * size, 0.18 * size
     return math.degrees(theta)
 
