@@ -27,6 +27,10 @@ quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bar
 detections_option = click.option(
     "--detections", "detections_path", type=click.Path(path_type=Path),
     help="Use these detections (kr-detect JSON or COCO results, keyed by frame file name) instead of a detector.")
+engine_option = click.option(
+    "--engine-option", "engine_options", multiple=True, metavar="KEY=VALUE",
+    help="A setting of the keypoint engine, repeatable: e.g. features=xfeat (LightGlue on XFeat, the fast one), "
+         "resize=0.75, top_k=2048, clahe=true; an unknown key lists the engine's.")
 _slices = SliceConfig()
 
 

@@ -10,9 +10,9 @@ import click
 
 from keyregion.geo import ReferenceMap
 from keyregion.mapindex import IndexConfig, MapIndex, index_engines
-from keyregion.matchers import make_matcher
+from keyregion.matchers import make_matcher, parse_engine_options
 
-from ._common import entry_point, json_option, overwrite_option, quiet_option, report
+from ._common import engine_option, entry_point, json_option, overwrite_option, quiet_option, report
 
 _defaults = IndexConfig()
 
@@ -28,11 +28,12 @@ _defaults = IndexConfig()
 @click.option("--levels", default=_defaults.levels, show_default=True,
               help="Pyramid levels (2 adds a half-resolution copy for frames coarser than the map).")
 @click.option("--tile-px", default=_defaults.tile_px, show_default=True, help="Tile size the map is read in.")
+@engine_option
 @overwrite_option
 @quiet_option
 @json_option
-def index(map_path, output, matcher, features_per_mpx, nms_radius_px, levels, tile_px, overwrite, quiet,
-          as_json) -> None:
+def index(map_path, output, matcher, features_per_mpx, nms_radius_px, levels, tile_px, engine_options, overwrite,
+          quiet, as_json) -> None:
     if output.exists() and not overwrite:
         raise click.UsageError(f"{output} already exists; choose another path or pass --overwrite")
     if output.suffix != ".npz":
@@ -41,7 +42,8 @@ def index(map_path, output, matcher, features_per_mpx, nms_radius_px, levels, ti
     config = IndexConfig(tile_px=tile_px, features_per_mpx=features_per_mpx, nms_radius_px=nms_radius_px,
                          levels=levels)
     start = time.perf_counter()
-    built = MapIndex.build(ref_map, make_matcher(matcher), config, progress=not quiet)
+    engine = make_matcher(matcher, **parse_engine_options(matcher, engine_options))
+    built = MapIndex.build(ref_map, engine, config, progress=not quiet)
     built.save(output)
     seconds = time.perf_counter() - start
     summary = {"map": str(map_path), "output": str(output), "matcher": matcher, "keypoints": len(built),

@@ -225,6 +225,10 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mode", "fused"], "fused mode needs"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,x"], "separated by commas"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,0"], "0.2 to 5"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--engine-option", "resize=0.5"],
+     "key-region mode runs no keypoint engine"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mode", "fused", "--map", "{flight}/frames/000000.jpg",
+      "--engine-option", "ratio"], "give KEY=VALUE with a key of sift's"),
 ])
 def test_kr_locate_bad_input_exits_2_with_one_line(args, message, kr_mapped, locate_flight_folder, tmp_path):
     fill = {"flight": locate_flight_folder, "out": tmp_path / "t.csv", "missing": tmp_path / "nope",

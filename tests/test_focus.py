@@ -33,6 +33,17 @@ def test_a_window_is_the_fewest_slices_that_hold_enough_predicted_cars():
     assert detection_window(wide, 1280, 720, 512, 0.2, 30, 24) == (0, 0, 922, 512)
 
 
+def test_among_windows_of_one_cost_the_one_holding_the_last_frames_cars_wins():
+    rng = np.random.default_rng(2)
+    # 22 identities in each of the left and right slices; the left holds more, the right the cars just described
+    left, right = rng.uniform([40, 40], [470, 470], (26, 2)), rng.uniform([810, 40], [1240, 470], (22, 2))
+    identities = np.vstack([left, right])
+    assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24) == (0, 0, 512, 512)
+    assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (768, 0, 1280, 512)
+    # never a dearer window for them
+    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (0, 0, 512, 512)
+
+
 def test_no_window_when_only_the_whole_frame_holds_enough_cars():
     rng = np.random.default_rng(1)
     everywhere = rng.uniform([0, 0], [1280, 720], (30, 2))

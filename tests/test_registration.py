@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
 
 import cv2
@@ -15,7 +16,7 @@ from keyregion.camera import Intrinsics, Pose, ground_to_image
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
 from keyregion.mapindex import IndexConfig, MapIndex
-from keyregion.matchers import MATCHERS, Features, SiftMatcher, make_matcher, radius_nms
+from keyregion.matchers import MATCHERS, Features, SiftMatcher, make_matcher, parse_engine_options, radius_nms
 from keyregion.registration import (IndexRegistrar, RegistrarConfig, Registration, Tracker, camera_position,
                                     frame_center, frame_to_map_points, make_registrar, registrar_engines)
 
@@ -300,6 +301,19 @@ def test_matcher_registry_and_options():
         make_matcher("sift", ratio_test=0.8)
     with pytest.raises(InputError, match="RANSAC"):
         RegistrarConfig(ransac="lmeds")
+
+
+def test_engine_options_from_the_command_line_take_their_defaults_types():
+    options = parse_engine_options("lightglue", ["features=xfeat", "resize=0.75", "top_k=512", "clahe=true",
+                                                 "rotations_deg=0,180", "weights=none"])
+    assert options == {"features": "xfeat", "resize": 0.75, "top_k": 512, "clahe": True, "rotations_deg": (0, 180),
+                       "weights": None}
+    assert make_matcher("lightglue", **options).config.rotations_deg == (0, 180)
+    for pair, message in [("resize", "give KEY=VALUE"), ("size=1", "a key of lightglue's: clahe"),
+                          ("top_k=0.5", "expected a whole number (its default is 1024)"),
+                          ("clahe=maybe", "expected true or false"), ("resize=x", "expected a number")]:
+        with pytest.raises(InputError, match=re.escape(message)):
+            parse_engine_options("lightglue", [pair])
 
 
 def test_sift_features_follow_the_pixel_convention():

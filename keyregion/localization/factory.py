@@ -30,6 +30,13 @@ def default_mode(dictionary: bool, ref_map: bool) -> str:
     return FUSED if dictionary and ref_map else KEY_REGION
 
 
+def keypoint_engine(mode: str, fallback: str | None = None) -> str | None:
+    """The keypoint engine `mode` runs: its own, the `fallback` named, fused's default one, or None."""
+    if mode in (KEY_REGION, FUSED):
+        return fallback or (FUSED_FALLBACK if mode == FUSED else None)
+    return mode
+
+
 def build_localizer(mode: str, camera: Intrinsics, *, dictionary: IdentityDictionary | None = None,
                     ref_map: ReferenceMap | None = None, index: str | Path | None = None,
                     config: LocateConfig = LocateConfig(), fallback: str | None = None,

@@ -78,10 +78,13 @@ def slice_grid(width: int, height: int, slice_size: int, overlap: float) -> tupl
 
 
 def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, overlap: float,
-                     min_identities: int, margin_px: float) -> Window | None:
+                     min_identities: int, margin_px: float, kept_uv: np.ndarray | None = None) -> Window | None:
     """The cheapest block of whole SAHI slices (x0, y0, x1, y1) holding `min_identities` of the
     predicted pixels `uv` at least `margin_px` inside it; None: only the whole frame does.
-    Cost is the block's slice count; among equals, the one holding most, then the most central."""
+    Cost is the block's slice count; among equals, the one holding most of `kept_uv` (the last
+    frame's described cars, whose descriptors are kept only if they are detected again), then
+    most identities, then the most central."""
+    kept_uv = np.empty((0, 2)) if kept_uv is None else kept_uv
     xs, ys = slice_grid(width, height, slice_size, overlap)
     best: tuple[tuple[float, ...], Window] | None = None
     for i0 in range(len(xs)):
@@ -96,7 +99,7 @@ def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, o
                     if inside < min_identities:
                         continue
                     off_centre = math.hypot((box[0] + box[2] - width) / 2, (box[1] + box[3] - height) / 2)
-                    key = (slices, -inside, off_centre)
+                    key = (slices, -_inside(kept_uv, box, margin_px, width, height), -inside, off_centre)
                     if best is None or key < best[0]:
                         best = (key, box)
     return None if best is None else best[1]

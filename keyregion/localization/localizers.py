@@ -116,13 +116,15 @@ class KeyRegionLocalizer:
             return None
         self._index_around(prior, row.alt_m)
         near = self._candidates(prior, row.alt_m)
+        kept = self.memory.ground if self.memory is not None and self.memory.ground is not None else np.empty((0, 2))
         try:
             uv = image_points(cam, self.index.centers[near], row, prior.en, prior.heading_deg)
+            kept_uv = image_points(cam, kept, row, prior.en, prior.heading_deg)
         except ValueError:   # a point behind the camera: attitude far from nadir, look everywhere
             return None
         uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)]
         return detection_window(uv, cam.width, cam.height, slicing.slice_size, slicing.overlap,
-                                cfg.min_identities, cfg.margin_px)
+                                cfg.min_identities, cfg.margin_px, kept_uv)
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:

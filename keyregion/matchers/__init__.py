@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from ..errors import InputError
 from .base import Engine, Features, Matcher, PairMatcher, Preprocess, radius_nms, turn_image
 from .lightglue import LightGlueConfig, LightGlueMatcher
@@ -27,6 +29,13 @@ def make_matcher(name: str, **options: object) -> Engine:
     return cls.from_options(**options)
 
 
+def parse_engine_options(name: str, pairs: Iterable[str]) -> dict[str, object]:
+    """`KEY=VALUE` texts as the flat options of the engine `name` (see `Engine.parse_options`)."""
+    if name not in ENGINES:
+        raise InputError(f"unknown matcher {name!r}; choose one of {', '.join(sorted(ENGINES))}")
+    return ENGINES[name].parse_options(pairs)
+
+
 __all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LightGlueConfig", "LightGlueMatcher",
            "LoFTRConfig", "LoFTRMatcher", "Matcher", "PairMatcher", "Preprocess", "SiftConfig", "SiftMatcher",
-           "XFeatConfig", "XFeatMatcher", "make_matcher", "radius_nms", "turn_image"]
+           "XFeatConfig", "XFeatMatcher", "make_matcher", "parse_engine_options", "radius_nms", "turn_image"]

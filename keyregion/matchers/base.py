@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import ClassVar
 
@@ -142,6 +142,20 @@ def turn_image(image: np.ndarray, deg: int) -> tuple[np.ndarray, Callable[[np.nd
     return turned, lambda uv: ((uv - new_centre) @ rot + centre).astype(np.float32)  # R^T (x' - c') + c
 
 
+def _typed(text: str, default: object) -> object:
+    """`text` as a value of `default`'s type (ValueError where it is not one)."""
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(text)
+        return text.lower() in ("true", "1", "yes")
+    if isinstance(default, tuple):
+        kind = type(default[0]) if default else float
+        return tuple(kind(part) for part in text.split(",") if part.strip())
+    if isinstance(default, (int, float)):
+        return type(default)(text)
+    return None if default is None and text.lower() == "none" else text
+
+
 class Engine(ABC):
     """What every matching engine shares: a name, its knobs, its image conditioning and
     whether its descriptions survive a rotation.
@@ -174,6 +188,28 @@ class Engine(ABC):
         pre = {k: v for k, v in options.items() if k in pre_keys}
         cfg = {k: v for k, v in options.items() if k not in pre_keys}
         return cls(cls.config_class(**cfg), replace(cls.default_preprocess, **pre))
+
+    @classmethod
+    def parse_options(cls, pairs: Iterable[str]) -> dict[str, object]:
+        """`KEY=VALUE` texts (kr-locate's and kr-index's --engine-option) as `from_options` keywords,
+        each value read as its option's default is: a number, true/false, a comma-separated tuple,
+        text (``none``: None where the default is None)."""
+        defaults = {f.name: f.default for f in (*fields(Preprocess), *fields(cls.config_class))}
+        options: dict[str, object] = {}
+        for pair in pairs:
+            key, sep, text = pair.partition("=")
+            key = key.strip()
+            if not sep or key not in defaults:
+                valid = ", ".join(sorted(defaults))
+                raise InputError(f"engine option {pair!r}: give KEY=VALUE with a key of {cls.name}'s: {valid}")
+            try:
+                options[key] = _typed(text.strip(), defaults[key])
+            except ValueError:
+                kind = {bool: "true or false", int: "a whole number", float: "a number",
+                        tuple: "numbers separated by commas"}.get(type(defaults[key]), "text")
+                raise InputError(f"engine option {pair!r}: expected {kind} (its default is {defaults[key]!r})") \
+                    from None
+        return options
 
     @classmethod
     def options(cls) -> frozenset[str]:
