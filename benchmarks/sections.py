@@ -585,6 +585,69 @@ def speed_section(work: Path) -> list[str]:
             "SIFT tracking ≥ 8 frames/s, XFeat ≥ 5.", ""]
 
 
+def video_rate_flight(setup: Path, out: Path, name: str = "fp2_300ft", fps: float = 5.0) -> Path:
+    """Flight `name` of the paper setup flown again at `fps` frames/s, its simulation otherwise the same."""
+    from keyregion.sim.fly import FlightConfig, simulate_flight
+    from keyregion.sim.world import load_world
+
+    if not out.exists():
+        simulation = json.loads((setup / name / "flight.json").read_text())["simulation"]
+        simulate_flight(load_world(setup / "world"), FlightConfig(**{**simulation, "fps": fps}), out, progress=False)
+    return out
+
+
+def video_speed_section(work: Path) -> list[str]:
+    """kr-locate at the frame rate of a video (5 frames/s: 1.6 m between frames, 98 % overlap) beside the
+    benchmark's 1 frame/s, quiet and with a core busy; LightGlue's feature options and threads."""
+    setup, steps, rows = paper_setup(work), Steps(), []
+    ref_map, dictionary = setup / "world" / "map.tif", fp1_dictionary(work)
+    flights = {"1 frame/s (Flight Path #2)": setup / "fp2_300ft",
+               "5 frames/s (the same path)": video_rate_flight(setup, work / "fp2_300ft_5fps")}
+
+    def locate(flight: Path, *options: str, busy: bool = False) -> dict:
+        with steps.step(f"kr-locate {flight.name} {' '.join(options)} busy={busy}"), \
+                _BusyCore() if busy else contextlib.nullcontext():
+            return kr("kr-locate", str(flight), *options, "-o", str(work / f"video_{flight.name}.csv"),
+                      "--truth", str(flight / "truth.csv"), "--overwrite")
+
+    def row(what: str, rate: str, load: str, t: dict, stages: str) -> str:
+        return (f"| {what} | {rate} | {load} | {t['frames']} | {stages} | {t['fps']:.2f} | {t['lock_rate']:.3f} | "
+                f"{t['mean_error_m']:.2f} m | {t.get('wrong_locks', 0)} |")
+
+    for rate, flight in flights.items():
+        for busy in (False, True):
+            t = locate(flight, "--dictionary", str(dictionary), "--mode", "key-region", busy=busy)
+            st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
+            rows.append(row("key-region", rate, "one busy" if busy else "quiet", t,
+                            f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f}"))
+        t = locate(flight, "--mode", "sift", "--map", str(ref_map), "--index", str(work / "map_index.npz"))
+        rows.append(row("sift", rate, "quiet", t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
+    glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", ()),
+            ("lightglue (ALIKED-N16rot), 2 torch threads", ("threads=2",)),
+            ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"))]
+    for what, options in glue:
+        index = work / f"lightglue_{'xfeat' if options and options[0] == 'features=xfeat' else 'aliked'}.npz"
+        t = locate(setup / "fp2_300ft", "--mode", "lightglue", "--map", str(ref_map), "--index", str(index),
+                   *[a for o in options for a in ("--engine-option", o)])
+        rows.append(row(what, "1 frame/s (Flight Path #2)", "quiet", t,
+                        f"register {1000 * t['stage_seconds']['register']:.0f}"))
+    return ["## Speed: kr-locate at a video's frame rate, and LightGlue's options (#15, #14)", "",
+            f"Machine: {machine()}. `python benchmarks/run.py docs/BENCHMARKS.md --only video_speed`. Flight Path #2 "
+            "at 300 ft as the benchmark has it (1 frame/s, 8 m between frames) and flown again at 5 frames/s "
+            "(`kr-sim flight` with its settings but `--fps 5`: 1.6 m between frames, as a video decoded at 5 "
+            "frames/s), each against Flight Path #1's dictionary (key-region) or the other-day map (keypoints). "
+            "The more two frames overlap, the more cars keep the descriptors of the frame before (only 2 are "
+            "encoded again as a check) and the more of them the focus window holds: a drone's video is the "
+            "cheap case, the 1-frame/s photo survey the dear one. Median ms per frame (key-region: detect / "
+            "encode / match / pose); frames/s over the whole run, cold start included; a wrong lock is a "
+            "locked frame more than 10 m off. LightGlue's engine options through `--engine-option` "
+            "(`threads`: torch threads inside its call, 0 = the loop's one).", "",
+            "| engine | frames | other load | frames located | per stage | frames/s | lock rate | mean error | "
+            "wrong locks |", "|---|---|---|---|---|---|---|---|---|", *rows, "",
+            "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8 (#15); LightGlue "
+            "tracking ≤ 0.5 s a 1280×720 frame on 2 cores (#14).", ""]
+
+
 @contextlib.contextmanager
 def _environment(values: dict[str, str]) -> Iterator[None]:
     """These environment variables set for the commands run inside, the old values back after."""
@@ -903,7 +966,7 @@ SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pip
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
             "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section,
-            "scale": scale_section, "knn": knn_section, "city": city_section}
+            "scale": scale_section, "knn": knn_section, "city": city_section, "video_speed": video_speed_section}
 
 
 def main(target: str, only: list[str]) -> None:

@@ -83,7 +83,10 @@ class LightGlueConfig:
     given correspondences), 1.0 one. `top_k` caps a frame's keypoints per turn and a map
     window's strongest `map_top_k` are matched (the index keeps more): 512 and 1024 instead of
     1024 and 2048 locked only 75 % (6.3 m). XFeat with LighterGlue is the fast option: 0.41 s on
-    one core and 0.26 s on two, locking 100 % (2.0 m) with ``clahe=True`` but 81 % (13 m) raw.
+    one core and 0.26 s on two, locking 100 % (2.0 m) with ``clahe=True`` but 81 % (13 m) raw, on
+    those 16 frames; over the whole flight from a cold start (kr-locate, 2 threads) it tracked in
+    0.36 s a frame but locked 75 % (mean 4.0 m, no wrong lock; raw: 72 %, 4 wrong locks), ALIKED-N16rot
+    98 % (0.86 m) in 1.33 s (2.23 s on the loop's one thread) — docs/BENCHMARKS.md, video speed.
 
     `depth_confidence` and `width_confidence` are LightGlue's early stop and point pruning (-1:
     off), `filter_threshold` the score a match must exceed. `threads`: torch threads while it
