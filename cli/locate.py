@@ -108,11 +108,12 @@ def _flight_or_live(flight_path: Path | None, live: LiveSpec | None, flight_only
 def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs: tuple[str, ...]) -> dict | None:
     """The keypoint engine's flat options from --weights and --engine-option (None: its defaults)."""
     engine = keypoint_engine(mode, fallback)
-    if pairs and engine is None:
-        raise InputError("--engine-option: key-region mode runs no keypoint engine; add --fallback ENGINE or "
-                         "choose a keypoint --mode")
-    options = {**({"weights": str(weights)} if weights else {}), **parse_engine_options(engine, pairs)} \
-        if engine else {}
+    if engine is None:
+        if pairs:
+            raise InputError("--engine-option: key-region mode runs no keypoint engine; add --fallback ENGINE or "
+                             "choose a keypoint --mode")
+        return None
+    options = {**({"weights": str(weights)} if weights else {}), **parse_engine_options(engine, pairs)}
     return options or None
 
 

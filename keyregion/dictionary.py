@@ -35,8 +35,8 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import jsonschema_rs
+import numpy as np
 from jsonschema import Draft202012Validator, ValidationError
 from scipy.spatial import cKDTree
 from shapely.geometry import MultiPoint, Point, Polygon
@@ -430,7 +430,6 @@ class SchemaCheck:
     project's messages (`_schema_problem`)."""
 
     def __init__(self, schema: dict) -> None:
-        self.schema = schema
         self.reference = Draft202012Validator(schema)
         self.fast = jsonschema_rs.validator_for(schema)
 

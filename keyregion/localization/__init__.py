@@ -20,6 +20,6 @@ from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offs
 
 __all__ = ["FUSED", "INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix",
            "FrameChain", "FrameResult", "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig",
-           "Localizer", "Match", "Prior", "build_localizer", "choose_pose", "default_mode", "keypoint_engine", "level_pose",
-           "locate_flight", "locate_frames", "localizer_modes", "predicted_ground", "rectified_offsets",
+           "Localizer", "Match", "Prior", "build_localizer", "choose_pose", "default_mode", "keypoint_engine",
+           "level_pose", "locate_flight", "locate_frames", "localizer_modes", "predicted_ground", "rectified_offsets",
            "solve_ground_pose", "stage_seconds", "tilted_pose"]

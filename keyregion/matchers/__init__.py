@@ -20,20 +20,21 @@ PAIR_MATCHERS: dict[str, type[PairMatcher]] = {"loftr": LoFTRMatcher}
 ENGINES: dict[str, type[Engine]] = {**MATCHERS, **PAIR_MATCHERS}
 
 
-def make_matcher(name: str, **options: object) -> Engine:
-    """The engine registered as `name`, built from flat options (see `Engine.from_options`)."""
+def _engine(name: str) -> type[Engine]:
     try:
-        cls = ENGINES[name]
+        return ENGINES[name]
     except KeyError:
         raise InputError(f"unknown matcher {name!r}; choose one of {', '.join(sorted(ENGINES))}") from None
-    return cls.from_options(**options)
+
+
+def make_matcher(name: str, **options: object) -> Engine:
+    """The engine registered as `name`, built from flat options (see `Engine.from_options`)."""
+    return _engine(name).from_options(**options)
 
 
 def parse_engine_options(name: str, pairs: Iterable[str]) -> dict[str, object]:
     """`KEY=VALUE` texts as the flat options of the engine `name` (see `Engine.parse_options`)."""
-    if name not in ENGINES:
-        raise InputError(f"unknown matcher {name!r}; choose one of {', '.join(sorted(ENGINES))}")
-    return ENGINES[name].parse_options(pairs)
+    return _engine(name).parse_options(pairs)
 
 
 __all__ = ["ENGINES", "MATCHERS", "PAIR_MATCHERS", "Engine", "Features", "LightGlueConfig", "LightGlueMatcher",
