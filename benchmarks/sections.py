@@ -818,13 +818,15 @@ def scale_section(work: Path) -> list[str]:
     from keyregion.dictionary import IdentityDictionary
 
     setup, dictionary, index = paper_setup(work), fp1_dictionary(work), work / "map_index.npz"
-    ref_map, v1 = setup / "world" / "map.tif", work / "fp1_v1.json"
-    kr("kr-dict", "convert", str(dictionary), "-o", str(v1), "--format-version", "1", quiet=False)
+    ref_map, v1, v3 = setup / "world" / "map.tif", work / "fp1_v1.json", work / "fp1_v3.json"
+    for version, path in ((1, v1), (3, v3)):
+        kr("kr-dict", "convert", str(dictionary), "-o", str(path), "--format-version", str(version), quiet=False)
     lines = ["## Scale: dictionary size, tiles, k-NN, kr-map on Dask (#17 so far)", "",
              f"Machine: {machine()}. The Flight Path #1 dictionary (kr-map's defaults) unless said.", "",
              "| dictionary | identities | bytes on disk | per identity | load (median of 3) |", "|---|---|---|---|---|"]
     for label, path in (("format 1 (descriptors as JSON text)", v1), ("format 2 (float16 + zlib, the default)",
-                                                                       dictionary)):
+                                                                       dictionary),
+                        ("format 3 (product-quantized, its codebook in the file)", v3)):
         loads = []
         for _ in range(3):
             start = time.perf_counter()
@@ -833,20 +835,29 @@ def scale_section(work: Path) -> list[str]:
         size = path.stat().st_size
         lines.append(f"| {label} | {len(d.identities)} | {size:,} | {size / len(d.identities) / 1e3:.1f} kB | "
                      f"{1000 * float(np.median(loads)):.0f} ms |")
-    tiles = work / "tiles"
-    kr("kr-dict", "tile", str(dictionary), "-o", str(tiles), "--cell-m", "100", quiet=False)
-    lines += ["", "kr-locate on Flight Path #2 (300 ft, key-region mode) from the one file and from 100 m tiles "
-              "(`kr-dict tile fp1.json -o tiles --cell-m 100`; kr-locate keeps the tiles around its estimate):", "",
-              "| dictionary | tiles | lock rate | mean error | frames/s | track |", "|---|---|---|---|---|---|"]
-    tracks = {}
-    for label, path in (("one file", dictionary), ("100 m tiles", tiles)):
-        tracks[label] = work / f"scale_{label.split()[0]}.csv"
-        t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(path), "--mode", "key-region",
-               "-o", str(tracks[label]), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
-        count = len(json.loads((tiles / "manifest.json").read_text())["tiles"]) if path == tiles else "–"
-        same = "" if label == "one file" else \
-            ("byte-identical" if tracks[label].read_bytes() == tracks["one file"].read_bytes() else "differs")
-        lines.append(f"| {label} | {count} | {t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | {t['fps']:.2f} | {same} |")
+    lines += ["", "kr-locate on Flight Path #2 (300 ft, key-region mode) from one file and from 100 m tiles "
+              "(`kr-dict tile DICT -o tiles --cell-m 100 --format-version V`; kr-locate keeps the tiles around its "
+              "estimate; a version-3 folder holds one codebook, in its manifest). 'Track': against the one file of "
+              "the same version:", "",
+              "| dictionary | tiles | bytes on disk | per identity | lock rate | mean error | frames/s | track |",
+              "|---|---|---|---|---|---|---|---|"]
+    for version, path in ((2, dictionary), (3, v3)):
+        tiles = work / f"tiles_v{version}"
+        kr("kr-dict", "tile", str(path), "-o", str(tiles), "--cell-m", "100", "--format-version", str(version),
+           quiet=False)
+        tracks = {}
+        for label, source in ((f"format {version}, one file", path), (f"format {version}, 100 m tiles", tiles)):
+            tracks[label] = work / f"scale_{len(tracks)}_v{version}.csv"
+            t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(source), "--mode", "key-region",
+                   "-o", str(tracks[label]), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
+            tiled = source == tiles
+            count = len(json.loads((tiles / "manifest.json").read_text())["tiles"]) if tiled else "–"
+            size = sum(f.stat().st_size for f in tiles.rglob("*.json")) if tiled else source.stat().st_size
+            first = next(iter(tracks.values()))
+            same = "" if not tiled else ("byte-identical" if tracks[label].read_bytes() == first.read_bytes()
+                                         else "differs")
+            lines.append(f"| {label} | {count} | {size:,} | {size / len(d.identities) / 1e3:.1f} kB | "
+                         f"{t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | {t['fps']:.2f} | {same} |")
     real, _ = IdentityDictionary.load(dictionary).descriptors()
     rows = [compare(real, n) for n in (1_000, 10_000, 100_000)]
     keys = list(rows[0])
@@ -858,16 +869,25 @@ def scale_section(work: Path) -> list[str]:
               *("| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows)]
     lines += ["", "kr-map on Dask: Flight Path #1 with the dictionary's own encoder (`kr-map fp1_300ft --map "
               "world/map.tif --index map_index.npz --encoder-from fp1.json --workers W`), a LocalCluster of W "
-              "single-thread processes:", "", "| workers | seconds | frames/s | identities | speed-up |",
-              "|---|---|---|---|---|"]
-    base = None
-    for workers in (1, 2):
-        m = kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "--encoder-from",
-               str(dictionary), "--workers", str(workers), "-o", str(work / f"dask{workers}.json"))
-        base = base or m["seconds"]
-        lines.append(f"| {workers} | {m['seconds']:.1f} | {m['frames'] / m['seconds']:.2f} | {m['identities']} | "
-                     f"{base / m['seconds']:.2f}× |")
+              f"single-thread processes, each count run {DASK_REPEATS} times in turn (1, 2, 1, 2, …: this host is "
+              "shared, and one pair of runs has swung between 1.17× and 1.57×); the median:", "",
+              "| workers | seconds (median) | each run | frames/s | identities | speed-up |", "|---|---|---|---|---|---|"]
+    runs: dict[int, list[dict]] = {1: [], 2: []}
+    for _ in range(DASK_REPEATS):
+        for workers in runs:
+            runs[workers].append(kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index),
+                                    "--encoder-from", str(dictionary), "--workers", str(workers),
+                                    "-o", str(work / f"dask{workers}.json"), "--overwrite"))
+    base = float(np.median([m["seconds"] for m in runs[1]]))
+    for workers, measured in runs.items():
+        seconds = float(np.median([m["seconds"] for m in measured]))
+        each = ", ".join(f"{m['seconds']:.1f}" for m in measured)
+        lines.append(f"| {workers} | {seconds:.1f} | {each} | {measured[0]['frames'] / seconds:.2f} | "
+                     f"{measured[0]['identities']} | {base / seconds:.2f}× |")
     return lines + [""]
+
+
+DASK_REPEATS = 3
 
 
 def knn_section(work: Path) -> list[str]:
@@ -887,22 +907,22 @@ def knn_section(work: Path) -> list[str]:
 
 def knn_lines(rows: list[dict], density: float) -> list[str]:
     """The compact k-NN section from `compact`'s rows."""
-    from keyregion.bench.knn import SHORT_CODE
+    from keyregion.bench.knn import SHORT_CODE, SHORTLIST
 
     keys, last = list(rows[0]), rows[-1]
-    held = last["views"] * (last["bytes a view"] + SHORT_CODE + 8) / 1e9
+    held = last["views"] * (last["bytes a view"] + SHORT_CODE + 8 + 4) / 1e9
     return ["## Scale: compact k-NN to 10⁶ identities (#17)", "",
             f"Machine: {machine()}. `python -m keyregion.bench.knn fp1.json --compact 1000,10000,1000000` "
             "(`python benchmarks/run.py docs/BENCHMARKS.md --only knn`): simulated views (4 an identity, perturbed "
             "from Flight Path #1's real ones), never all held as floats: each view as the dictionary's 240-byte "
-            "product-quantization code, a cold start shortlisting 200 views from faiss inverted lists of "
-            f"{SHORT_CODE}-byte codes (16 lists probed) and ranking them by their codes; once locked, only the views "
+            f"product-quantization code, a cold start shortlisting {SHORTLIST} views from faiss inverted lists of "
+            f"{SHORT_CODE}-byte codes (slices of 3 numbers, 4 bits each, scanned by faiss's SIMD 'fast scan'; 16 lists probed) and ranking them by their codes; once locked, only the views "
             f"of identities within 80 m of the position (at Flight Path #1's density, {density:.4f} identities/m²) "
             "decoded and searched exactly. Recall@5 is against exact search over the float views (streamed again, "
             "for 200 queries); 'own identity' is how often the 5-NN vote names the identity the query is a view of "
             "('exact': with the float views). Peak memory is the whole process's (Python, torch, the product "
             f"quantizer's training and the benchmark's own buffers included); the index itself holds {held:.2f} GB "
-            f"at {last['identities']:,} identities (per view its code, its shortlist code and an 8-byte id).", "",
+            f"at {last['identities']:,} identities (per view its code, its shortlist code, an 8-byte id and its code's 4-byte norm).", "",
             "Simulated identities are perturbations of Flight Path #1's real ones (about 750), so past about 10⁴ most "
             "of them are near-twins of others from the same real parent: even exact search names the query's own "
             "identity less and less often ('own identity (exact)'), and recall@5 then measures the order among "

@@ -13,7 +13,8 @@ from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
 from keyregion.plots import draw_identities
 from keyregion.text import printable
-from keyregion.tiles import CELL_M, TiledDictionary, check_tiles, load_dictionary, merge_into_tiles, whole, write_tiles
+from keyregion.tiles import (CELL_M, TILE_VERSION, TILE_VERSIONS, TiledDictionary, check_tiles, load_dictionary,
+                             merge_into_tiles, whole, write_tiles)
 
 from ._common import entry_point, json_option, overwrite_option, report
 
@@ -54,8 +55,11 @@ def info(path, png, map_path, as_json) -> None:
                      f"{s['bytes_per_detection']} per detection")
     if isinstance(loaded, TiledDictionary):
         s.update(tiles=len(loaded.tiles), cell_m=loaded.cell_m)
+        smaller = (f" (kr-dict tile --format-version {TILE_VERSION} writes them at a third of the size)"
+                   if loaded.dictionary_version < TILE_VERSION else "")
         lines.append(f"{len(loaded.tiles)} tiles of {loaded.cell_m:g} m, at most "
-                     f"{max(t.identities for t in loaded.tiles.values())} identities in one")
+                     f"{max(t.identities for t in loaded.tiles.values())} identities in one; tiles of format "
+                     f"version {loaded.dictionary_version}{smaller}")
     if png is not None:
         draw_identities(png, dictionary, ReferenceMap.open(map_path) if map_path is not None else None)
         s["png"] = str(png)
@@ -159,19 +163,26 @@ def convert(path, output, version, overwrite, as_json) -> None:
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="Tile folder to write.")
 @click.option("--cell-m", default=CELL_M, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Side of a tile's square of ground, metres of the dictionary's local frame.")
+@click.option("--format-version", "version", type=click.Choice([str(v) for v in TILE_VERSIONS]),
+              default=str(TILE_VERSION), show_default=True,
+              help="The tiles' format: 3, product-quantized against one codebook in the manifest (~2 kB an "
+                   "identity); 2, float16 descriptors (~3× the size).")
 @overwrite_option
 @json_option
-def tile(path, output, cell_m, overwrite, as_json) -> None:
+def tile(path, output, cell_m, version, overwrite, as_json) -> None:
     """Split DICT into a folder of tiles by ground cell (manifest.json + tiles/), which kr-locate reads a few at a
     time; a tile folder DICT is re-tiled."""
-    tiled = write_tiles(whole(load_dictionary(path)), output, cell_m, overwrite)
+    tiled = write_tiles(whole(load_dictionary(path)), output, cell_m, overwrite, version=int(version))
     s = tiled.manifest()
     most = max(t.identities for t in tiled.tiles.values())
-    summary = {"path": str(path), "output": str(output), "cell_m": cell_m, "tiles": len(tiled.tiles),
-               "identities": s["identities"], "detections": s["detections"], "views": s["views"],
-               "max_tile_identities": most, "bytes": tiled.bytes}
+    per_identity = round(tiled.bytes / s["identities"])
+    summary = {"path": str(path), "output": str(output), "cell_m": cell_m, "version": int(version),
+               "tiles": len(tiled.tiles), "identities": s["identities"], "detections": s["detections"],
+               "views": s["views"], "max_tile_identities": most, "bytes": tiled.bytes,
+               "bytes_per_identity": per_identity}
     line = (f"{printable(path)}: {s['identities']} identities → {len(tiled.tiles)} tiles of {cell_m:g} m (at most "
-            f"{most} identities in one), {tiled.bytes} bytes → {printable(output)}")
+            f"{most} identities in one), version {version}, {tiled.bytes} bytes ({per_identity} an identity) → "
+            f"{printable(output)}")
     report(summary, as_json, [line])
 
 

@@ -10,8 +10,9 @@ request), as one float16 array inside the JSON: zlib-compressed, base64, SHA-256
 with `numpy.frombuffer`. Each encoded detection names its row, in file order. Version 3 (read, and
 written on request) keeps them product-quantized (keyregion/pq.py): a byte per 4 numbers, with
 the codebook fitted on the file's own views beside them, both arrays stored as version 2 stores
-its one. The codebook is ~0.5 MB, so version 3 is the smaller only beyond a few thousand
-identities (a district, not a parking lot).
+its one. The codebook is ~0.5 MB, so a version-3 file is half a version-2 one at Flight Path #1's
+748 identities and ~2 kB an identity only beyond a few thousand; a tile folder (keyregion/tiles.py)
+holds one codebook for all its tiles, which is where version 3 is written by default.
 
 Merged dictionaries keep their first flight in `source` and the others, in order, in
 `source.merged_from`; each detection's `flight` indexes `[source, *source.merged_from]`, so a
@@ -49,7 +50,7 @@ from .pq import CODEBOOK_DTYPE, ProductQuantizer
 from .text import loads_json
 
 FORMAT = "keyregion-identity-dictionary"
-VERSION = 2                # written by default (3 on request: compact only at city scale, its codebook ~0.5 MB)
+VERSION = 2                # written by default: exact to float16 (3, on request and in tile folders: lossy, ~half)
 VERSIONS = (1, 2, 3)       # read, and written on request
 _VERSIONS_TEXT = ", ".join(map(str, VERSIONS[:-1])) + f" or {VERSIONS[-1]}"
 SCHEMA_RESOURCE = "schemas/dictionary.schema.json"
@@ -172,8 +173,11 @@ class IdentityDictionary:
 
     # -- JSON -------------------------------------------------------------------------------
 
-    def to_json(self, version: int = VERSION) -> dict:
-        """The document in format `version`, numbers rounded as written (a second round trip changes nothing)."""
+    def to_json(self, version: int = VERSION, quantizer: ProductQuantizer | None = None,
+                known: dict[bytes, np.ndarray] | None = None) -> dict:
+        """The document in format `version`, numbers rounded as written (a second round trip changes nothing).
+        Version 3: `quantizer`, a codebook to encode with (a tile folder's, shared by its tiles) instead of one
+        fitted on these views; `known`, codes by the bytes of the view they decode to, kept as they are."""
         if version not in VERSIONS:
             raise DictionaryError(f"format version {version}: this keyregion writes {_VERSIONS_TEXT}")
         rows = itertools.count() if version > 1 else None
@@ -184,24 +188,51 @@ class IdentityDictionary:
         if version == 2:
             doc["descriptors"] = _encode_array(self.descriptors()[0], DESCRIPTOR_DTYPE)
         elif version == 3:
-            doc["descriptors"] = self._quantized_block(doc["identities"])
+            doc["descriptors"] = self._quantized_block(doc["identities"], quantizer, known or {})
         return doc
 
-    def _quantized_block(self, identities: list[dict]) -> dict:
-        """Version 3's `descriptors` (`identities`: as the document has them): the codebook fitted on
-        these views, and their codes. The views are checked first: their codes cannot show a NaN."""
+    def _quantized_block(self, identities: list[dict], quantizer: ProductQuantizer | None,
+                         known: dict[bytes, np.ndarray]) -> dict:
+        """Version 3's `descriptors` (`identities`: as the document has them): the codebook, fitted on
+        these views unless given, and their codes. The views are checked first: their codes cannot show a NaN."""
         views = _unit_rows(self.descriptors()[0], [where for where, _ in _encoded(identities)])
-        if self._quantized is not None and np.array_equal(self._quantized[0], views):
+        if quantizer is None and self._quantized is not None and np.array_equal(self._quantized[0], views):
             return self._quantized[1]
-        if len(views):
-            pq = ProductQuantizer.fit(views)
-            codebook, codes = pq.centroids, pq.encode(views)
-        else:
+        if quantizer is None and len(views):
+            quantizer = ProductQuantizer.fit(views)
+        if quantizer is None:
             subspaces = ProductQuantizer.subspaces_for(int(self.descriptor_dim))
             codebook = np.zeros((subspaces, 0, int(self.descriptor_dim) // subspaces))
             codes = np.zeros((0, subspaces))
+        else:
+            codebook, codes = quantizer.centroids, np.zeros((len(views), quantizer.subspaces), np.uint8)
+            kept = [known.get(view.tobytes()) for view in views]
+            fresh = [k for k, code in enumerate(kept) if code is None]
+            codes[fresh] = quantizer.encode(views[fresh])
+            for k, code in enumerate(kept):
+                if code is not None:
+                    codes[k] = code
         return {"quantizer": "product", "codebook": _encode_array(codebook, CODEBOOK_DTYPE),
                 "codes": _encode_array(codes, CODE_DTYPE)}
+
+    def keep_codes(self, codebook: dict, known: dict[bytes, np.ndarray]) -> None:
+        """Version 3: hold these views' codes (`known`, by the bytes of the view each decodes to) against
+        `codebook` (a block) as a version-3 file read holds them: `quantized` gives them back, and a
+        version-3 file is written with them as they are."""
+        views = self.descriptors()[0]
+        codes = np.array([known[v.tobytes()] for v in views], np.uint8).reshape(len(views), codebook["shape"][0])
+        self._quantized = (views, {"quantizer": "product", "codebook": codebook, "codes": _encode_array(codes, CODE_DTYPE)})
+
+    def quantized(self) -> tuple[ProductQuantizer, dict[bytes, np.ndarray]] | None:
+        """A version-3 file's codebook, and its codes by the bytes of the view each decodes to (to write
+        them again as they were: re-encoding a decoded view moves ~10 % of its codes, so round trips
+        would drift); None for other versions, or once the descriptors changed."""
+        if self._quantized is None or not np.array_equal(self._quantized[0], self.descriptors()[0]):
+            return None
+        views, block = self._quantized
+        quantizer = read_codebook(block["codebook"], int(self.descriptor_dim), "descriptors.codebook", len(views))
+        codes = _decode_array(block["codes"], "descriptors.codes", [len(views), quantizer.subspaces], CODE_DTYPE, "")
+        return quantizer, {v.tobytes(): c for v, c in zip(views, codes, strict=True)}
 
     @classmethod
     def from_json(cls, doc: Any, encoder_checked: bool = False) -> IdentityDictionary:
@@ -217,19 +248,12 @@ class IdentityDictionary:
             dictionary._quantized = (views, doc["descriptors"])
         return dictionary
 
-    def to_text(self, version: int = VERSION, with_encoder: bool = True) -> str:
-        """The file's text, validated: one line per top-level key and per identity (version 2's
-        descriptors: the last line), so `grep`, `wc -l` and diffs work. Without `with_encoder`: a
-        tile's text (keyregion/tiles.py), whose folder's manifest holds the encoder once."""
+    def to_text(self, version: int = VERSION) -> str:
+        """The file's text, validated: one line per top-level key and per identity (versions 2 and 3:
+        the descriptors, the last line), so `grep`, `wc -l` and diffs work."""
         doc = self.to_json(version)
         validate(doc)
-        if not with_encoder:
-            del doc["encoder"]
-        identities = doc.pop("identities")
-        tail = f',\n"descriptors":{_dumps(doc.pop("descriptors"))}' if "descriptors" in doc else ""
-        head = ",\n".join(f"{json.dumps(k)}:{_dumps(v)}" for k, v in doc.items())
-        body = ",\n".join(_dumps(i) for i in identities)
-        return "{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]" + tail + "}\n"
+        return document_text(doc)
 
     def save(self, path: str | Path, overwrite: bool = False, version: int = VERSION) -> Path:
         """Validate, then write atomically: an existing file is replaced only with `overwrite` and only whole.
@@ -249,17 +273,15 @@ class IdentityDictionary:
         return cls.from_bytes(read_untrusted(path, DictionaryError, "an identity dictionary .json file"), path)
 
     @classmethod
-    def from_bytes(cls, data: bytes, path: str | Path, encoder: dict | None = None) -> IdentityDictionary:
-        """A dictionary file's bytes, read from `path`, as `load` reads them. `encoder`: a tile's
-        shared encoder (keyregion/tiles.py), validated with its manifest, put in before the rest of
-        the document is validated."""
+    def from_bytes(cls, data: bytes, path: str | Path, shared: dict | None = None) -> IdentityDictionary:
+        """A dictionary file's bytes, read from `path`, as `load` reads them. `shared`: what a tile's
+        folder holds once for its tiles (keyregion/tiles.py, validated with its manifest): their `version`,
+        the `encoder` and, in version 3, the `codebook` of the descriptors, put in before the rest is validated."""
         try:
             doc = _parse(data)
-            if encoder is not None and isinstance(doc, dict):
-                if "encoder" in doc:
-                    raise DictionaryError("has an encoder of its own, but a tile shares its folder's (manifest.json)")
-                doc = {**doc, "encoder": encoder}
-            dictionary = cls.from_json(doc, encoder_checked=encoder is not None)
+            if shared is not None and isinstance(doc, dict):
+                doc = _with_shared(doc, shared)
+            dictionary = cls.from_json(doc, encoder_checked=shared is not None)
         except DictionaryError as exc:
             raise DictionaryError(f"{path}: {exc}") from None
         dictionary.path, dictionary.file_bytes = Path(path), len(data)
@@ -657,21 +679,35 @@ def _unit_rows(rows: np.ndarray, names: list[str]) -> np.ndarray:
 
 
 def _dequantized(block: dict, n: int, dim: int) -> np.ndarray:
-    """Version 3's block as n × dim float32 unit rows: the codebook (subspaces × centroids × width, the
-    slices covering descriptor_dim), then the codes (n × subspaces, each below the centroids)."""
-    shape = block["codebook"]["shape"]
-    if len(shape) != 3 or shape[0] * shape[2] != dim or not shape[0] or shape[1] > 256 or (n and not shape[1]):
-        raise DictionaryError(f"descriptors.codebook.shape: {shape}, expected [slices, centroids (1 to 256), "
-                              f"numbers a slice] with slices × numbers = {dim} (descriptor_dim)")
-    codebook = _decode_array(block["codebook"], "descriptors.codebook", shape, CODEBOOK_DTYPE, "")
-    if not np.isfinite(codebook).all():
-        raise DictionaryError("descriptors.codebook: holds a number that is not finite")
-    codes = _decode_array(block["codes"], "descriptors.codes", [n, shape[0]], CODE_DTYPE,
+    """Version 3's block as n × dim float32 unit rows: the codebook (`read_codebook`), then the codes
+    (n × slices, each below the centroids)."""
+    quantizer = read_codebook(block["codebook"], dim, "descriptors.codebook", n)
+    codes = _decode_array(block["codes"], "descriptors.codes", [n, quantizer.subspaces], CODE_DTYPE,
                           "the encoded detections × codebook slices")
-    if codes.size and int(codes.max()) >= shape[1]:
+    if codes.size and int(codes.max()) >= quantizer.centroids.shape[1]:
         raise DictionaryError(f"descriptors.codes: a code of {int(codes.max())}, but the codebook has "
-                              f"{shape[1]} centroids a slice")
-    return ProductQuantizer(codebook.astype(np.float32)).decode(codes)
+                              f"{quantizer.centroids.shape[1]} centroids a slice")
+    return quantizer.decode(codes)
+
+
+def read_codebook(block: dict, dim: int, where: str, views: int = 1) -> ProductQuantizer:
+    """A version-3 codebook block (a file's, or a tile folder's, shared by its tiles): slices × centroids
+    × numbers a slice, the slices covering descriptor_dim, finite; no centroid only where no view is."""
+    shape = block["shape"]
+    if len(shape) != 3 or shape[0] * shape[2] != dim or not shape[0] or shape[1] > 256 or (views and not shape[1]):
+        raise DictionaryError(f"{where}.shape: {shape}, expected [slices, centroids (1 to 256), numbers a slice] "
+                              f"with slices × numbers = {dim} (descriptor_dim)")
+    return _codebook(block["data"], block["sha256"], block["dtype"], tuple(shape), where)
+
+
+@lru_cache(maxsize=4)
+def _codebook(data: str, sha256: str, dtype: str, shape: tuple[int, ...], where: str) -> ProductQuantizer:
+    """A codebook decoded once (7 ms): every tile of a folder shares its manifest's, read anew each tile."""
+    block = {"data": data, "sha256": sha256, "dtype": dtype, "shape": list(shape)}
+    codebook = _decode_array(block, where, list(shape), CODEBOOK_DTYPE, "")
+    if not np.isfinite(codebook).all():
+        raise DictionaryError(f"{where}: holds a number that is not finite")
+    return ProductQuantizer(codebook.astype(np.float32))
 
 
 def _check_numbers(where: str, values: list, dim: int) -> None:
@@ -832,6 +868,41 @@ def _reject_constant(name: str) -> None:
 
 def _dumps(value: Any, sort_keys: bool = False) -> str:
     return json.dumps(value, separators=(",", ":"), allow_nan=False, sort_keys=sort_keys)
+
+
+def tile_document(doc: dict) -> dict:
+    """A validated document without what its tile folder's manifest holds once: the encoder and, in
+    version 3, the codebook (`from_bytes` puts them back)."""
+    out = {k: v for k, v in doc.items() if k != "encoder"}
+    if doc["version"] == 3:
+        out["descriptors"] = {k: v for k, v in doc["descriptors"].items() if k != "codebook"}
+    return out
+
+
+def _with_shared(doc: dict, shared: dict) -> dict:
+    """A tile's document with its folder's shared parts put back; a tile that has them itself is refused."""
+    version = doc.get("version")
+    if version != shared["version"]:
+        raise DictionaryError(f"version {version if type(version) is int else _describe(version)}, but "
+                              f"manifest.json says its tiles are version {shared['version']}")
+    if "encoder" in doc:
+        raise DictionaryError("has an encoder of its own, but a tile shares its folder's (manifest.json)")
+    doc = {**doc, "encoder": shared["encoder"]}
+    if shared["version"] == 3 and isinstance(doc.get("descriptors"), dict):
+        if "codebook" in doc["descriptors"]:
+            raise DictionaryError("has a codebook of its own, but a version-3 tile shares its folder's (manifest.json)")
+        doc["descriptors"] = {**doc["descriptors"], "codebook": shared["codebook"]}
+    return doc
+
+
+def document_text(doc: dict) -> str:
+    """A document as a file holds it: one line per top-level key and per identity, `descriptors` last."""
+    doc = dict(doc)
+    identities = doc.pop("identities")
+    tail = f',\n"descriptors":{_dumps(doc.pop("descriptors"))}' if "descriptors" in doc else ""
+    head = ",\n".join(f"{json.dumps(k)}:{_dumps(v)}" for k, v in doc.items())
+    body = ",\n".join(_dumps(i) for i in identities)
+    return "{\n" + head + ',\n"identities":[\n' + body + ("\n" if body else "") + "]" + tail + "}\n"
 
 
 def _plain(value: Any) -> Any:

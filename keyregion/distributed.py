@@ -16,7 +16,7 @@ its seed), or taken from another dictionary. The per-flight dictionaries are the
 
 Workers open the flights, map, map index and detections by path, so on a real cluster those
 paths must be readable on every worker machine. Each worker runs one task at a time on one core
-(`OneThread`): torch, OpenCV and ONNX Runtime would each otherwise take every core per worker.
+(`OneThread`): torch, OpenCV, BLAS and ONNX Runtime would each otherwise take every core per worker.
 """
 
 from __future__ import annotations
@@ -106,15 +106,19 @@ class FleetResult:
 
 
 def one_thread() -> None:
-    """One core per task: torch, OpenCV and the encoder's ONNX Runtime sessions to a single thread."""
+    """One core per task: torch, OpenCV, numpy's BLAS and the encoder's ONNX Runtime sessions to a single
+    thread (a BLAS of two threads in each of two workers on two cores waits at every product for the
+    thread the other worker has parked, keyregion/threads.py)."""
     import cv2
     import torch
+    from threadpoolctl import threadpool_limits
 
-    from .encoders import runtime
+    from . import threads
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    runtime.THREADS = 1   # read when a session is made: the encoders a worker builds get one thread
+    threadpool_limits(limits=1, user_api="blas")   # from now on in this worker process, not only in a `with`
+    threads.ENCODER = 1   # read when a session is made: the encoders a worker builds get one thread
 
 
 def _plugin():

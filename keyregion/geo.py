@@ -12,7 +12,7 @@ import math
 import os
 import warnings
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
@@ -76,28 +76,27 @@ class LocalFrame:
         if not (-90.0 < self.lat0 < 90.0 and -180.0 <= self.lon0 <= 180.0):
             raise ValueError(f"LocalFrame origin ({self.lat0}, {self.lon0}) is not a valid lat/lon")
 
-    @cached_property
+    @property
     def crs(self) -> pyproj.CRS:
-        return pyproj.CRS.from_proj4(
-            f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k=1 +x_0=0 +y_0=0 "
-            "+datum=WGS84 +units=m +no_defs"
-        )
-
-    @cached_property
-    def _forward(self) -> pyproj.Transformer:
-        return pyproj.Transformer.from_crs(_WGS84, self.crs, always_xy=True)
-
-    @cached_property
-    def _inverse(self) -> pyproj.Transformer:
-        return pyproj.Transformer.from_crs(self.crs, _WGS84, always_xy=True)
+        return _tangent(self.lat0, self.lon0)[0]
 
     def to_enu(self, lat: Arr, lon: Arr) -> Pair:
-        e, n = self._forward.transform(np.asarray(lon, float), np.asarray(lat, float))
+        e, n = _tangent(self.lat0, self.lon0)[1].transform(np.asarray(lon, float), np.asarray(lat, float))
         return _out(e, n, _is_scalar(lat, lon))
 
     def to_latlon(self, e: Arr, n: Arr) -> Pair:
-        lon, lat = self._inverse.transform(np.asarray(e, float), np.asarray(n, float))
+        lon, lat = _tangent(self.lat0, self.lon0)[2].transform(np.asarray(e, float), np.asarray(n, float))
         return _out(lat, lon, _is_scalar(e, n))
+
+
+@lru_cache(maxsize=64)
+def _tangent(lat0: float, lon0: float) -> tuple[pyproj.CRS, pyproj.Transformer, pyproj.Transformer]:
+    """A frame origin's CRS and its two transformers, made once per origin (13 ms each: a tile folder's
+    every tile, and every dictionary load, builds frames at the same origin); pyproj's are thread-safe."""
+    crs = pyproj.CRS.from_proj4(f"+proj=tmerc +lat_0={lat0!r} +lon_0={lon0!r} +k=1 +x_0=0 +y_0=0 "
+                                "+datum=WGS84 +units=m +no_defs")
+    return (crs, pyproj.Transformer.from_crs(_WGS84, crs, always_xy=True),
+            pyproj.Transformer.from_crs(crs, _WGS84, always_xy=True))
 
 
 def _geod_inv(lat1, lon1, lat2, lon2) -> tuple[np.ndarray, np.ndarray, bool]:

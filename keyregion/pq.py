@@ -82,17 +82,26 @@ class ProductQuantizer:
         return rows / np.where(norms > 0, norms, 1.0)
 
 
-    def cosines(self, queries: np.ndarray, codes: np.ndarray) -> np.ndarray:
+    def cosines(self, queries: np.ndarray, codes: np.ndarray, norms: np.ndarray | None = None) -> np.ndarray:
         """q × m: the cosine of each unit query (q × D) to the decoded views of its m codes (q × m × subspaces),
-        from per-query tables of slice products and the centroids' squared norms (slices are disjoint, so a
-        view's squared norm is their sum): no view is decoded."""
+        from per-query tables of slice products and the views' norms (`norms`, q × m, as `norms` gives them,
+        or computed here): no view is decoded."""
         q, (subspaces, k, width) = len(queries), self.centroids.shape
         slices = np.asarray(queries, np.float32).reshape(q, subspaces, width).transpose(1, 0, 2)
         products = np.matmul(slices, self.centroids.transpose(0, 2, 1)).transpose(1, 0, 2).ravel()   # q × S × K
         slots = np.asarray(codes, np.int32) + np.arange(0, subspaces * k, k, dtype=np.int32)
         dots = np.take(products, slots + (np.arange(q) * subspaces * k)[:, None, None]).sum(axis=2)
-        norms = np.sqrt(np.take(np.einsum("skw,skw->sk", self.centroids, self.centroids).ravel(), slots).sum(axis=2))
+        norms = self._norms(slots) if norms is None else norms
         return dots / np.where(norms > 0, norms, 1.0)
+
+    def norms(self, codes: np.ndarray) -> np.ndarray:
+        """The norm of each code's decoded view before normalisation (slices are disjoint, so its square
+        is the sum of the centroids' squared norms): kept beside codes, it halves `cosines`' work."""
+        return self._norms(np.asarray(codes, np.int32) + np.arange(0, self.centroids.size // self.centroids.shape[2],
+                                                                   self.centroids.shape[1], dtype=np.int32))
+
+    def _norms(self, slots: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.take(np.einsum("skw,skw->sk", self.centroids, self.centroids).ravel(), slots).sum(axis=-1))
 
 
 def _distinct_start(part: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

@@ -1,10 +1,16 @@
 """A dictionary as a folder of tiles, so that kr-locate holds only the ground around it.
 
 ```
-FOLDER/manifest.json      format, version, cell_m, the shared metadata and encoder (once), the tiles
-FOLDER/tiles/eI_nJ.json   a version-2 dictionary document without `encoder`: the identities whose
-                          centre lies in cell (I, J)
+FOLDER/manifest.json      format, version, cell_m, the shared metadata and encoder (once), the tiles,
+                          and in version 3 the descriptors' product-quantization codebook (once)
+FOLDER/tiles/eI_nJ.json   a dictionary document (version 3, or 2) without `encoder` or codebook: the
+                          identities whose centre lies in cell (I, J)
 ```
+
+New folders are version 3 (product-quantized, keyregion/pq.py): the codebook, ~0.5 MB, is fitted
+once on the whole dictionary's views (or is the version-3 file's own) and each tile holds only its
+codes, a byte per 4 numbers, so the folder costs ~2 kB an identity against ~6 kB in version 2.
+A merge encodes the new views with the folder's codebook and keeps every other code as it was.
 
 Cells are `cell_m` squares of the dictionary's own local frame (`source.origin`, the frame all
 its geometry is computed in), cell (I, J) covering east [I·cell_m, (I+1)·cell_m) and north
@@ -34,12 +40,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .dictionary import DictionaryError, Identity, IdentityDictionary, SchemaCheck, _enu, merge, utc_now, validate
+from .dictionary import (DictionaryError, Identity, IdentityDictionary, SchemaCheck, _enu, document_text, merge,
+                         read_codebook, tile_document, utc_now, validate)
 from .fileio import atomic_folder, read_json, write_json
+from .pq import ProductQuantizer
 
 FORMAT = "keyregion-tiled-dictionary"
 VERSION = 1
-DICTIONARY_VERSION = 2   # the tiles' format: version 3 fits a codebook (~0.5 MB) to each file, more than most tiles
+TILE_VERSIONS = (2, 3)   # the tiles' format, one for a whole folder
+TILE_VERSION = 3         # new folders': product-quantized against the manifest's one codebook (2: float16, 3× the size)
 MANIFEST = "manifest.json"
 SCHEMA_RESOURCE = "schemas/tiles.schema.json"
 CELL_M = 250.0       # default cell side: a parking lot or two, about a 300 ft frame's footprint and a half
@@ -119,6 +128,8 @@ class TiledDictionary:
     descriptor_dim: int
     next_id: int
     tiles: dict[str, Tile]
+    dictionary_version: int = TILE_VERSION
+    codebook: dict | None = None        # version 3: the product-quantization codebook block every tile's codes index
     created: str = field(default_factory=utc_now)
     cache_tiles: int = CACHE_TILES
     reads: int = field(default=0, init=False)
@@ -141,7 +152,8 @@ class TiledDictionary:
         tiles = {t["id"]: Tile(tuple(t["cell"]), t["identities"], t["detections"], t["views"], t["bytes"],
                                t["sha256"]) for t in doc["tiles"]}
         return cls(path, float(doc["cell_m"]), doc["source"], doc["detector"], doc["association"], doc["encoder"],
-                   int(doc["descriptor_dim"]), int(doc["next_id"]), tiles, doc["created"], cache_tiles)
+                   int(doc["descriptor_dim"]), int(doc["next_id"]), tiles, doc["dictionary_version"],
+                   doc.get("codebook"), doc["created"], cache_tiles)
 
     def tile(self, tile_id: str, keep: Iterable[str] = ()) -> IdentityDictionary:
         """One tile's identities (read, hash-checked and validated the first time, then cached; the
@@ -169,7 +181,8 @@ class TiledDictionary:
         if hashlib.sha256(data).hexdigest() != tile.sha256:
             raise DictionaryError(f"{where}: not the file {MANIFEST} lists (its SHA-256 differs: damaged, edited or "
                                   "from another folder); copy the whole folder again, or re-tile with kr-dict tile")
-        dictionary = IdentityDictionary.from_bytes(data, where, self.encoder)
+        shared = {"version": self.dictionary_version, "encoder": self.encoder, "codebook": self.codebook}
+        dictionary = IdentityDictionary.from_bytes(data, where, shared)
         self.reads += 1
         frame = self.local_frame()
         problem = None
@@ -202,8 +215,9 @@ class TiledDictionary:
         return sorted(tile_id(c) for c in cells_within(np.asarray(en), radius_m, self.cell_m)
                       if tile_id(c) in self.tiles)
 
-    def region(self, tile_ids: Iterable[str]) -> IdentityDictionary:
-        """The identities of these tiles as one dictionary, in id order, with the folder's metadata."""
+    def region(self, tile_ids: Iterable[str], codes: bool = False) -> IdentityDictionary:
+        """The identities of these tiles as one dictionary, in id order, with the folder's metadata;
+        `codes` (version 3): holding the tiles' codes, to be written again as they are (a merge, a re-tile)."""
         tile_ids = list(tile_ids)
         identities = [x for t in tile_ids for x in self.tile(t, keep=tile_ids).identities]
         ids = [x.id for x in identities]
@@ -213,12 +227,22 @@ class TiledDictionary:
                                   "kr-dict tile")
         region = IdentityDictionary(self.source, self.detector, self.association, self.encoder,
                                     sorted(identities, key=lambda x: x.id), self.created, self.descriptor_dim)
-        region.path, region.file_version = self.path, DICTIONARY_VERSION
+        region.path, region.file_version = self.path, self.dictionary_version
+        if codes and self.codebook is not None:
+            known = {}
+            for t in tile_ids:
+                known.update(self.tile(t, keep=tile_ids).quantized()[1])
+            region.keep_codes(self.codebook, known)
         return region
+
+    @property
+    def quantizer(self) -> ProductQuantizer | None:
+        """Version 3: the codebook every tile's codes index (a merge encodes new views with it)."""
+        return None if self.codebook is None else read_codebook(self.codebook, self.descriptor_dim, "codebook", 0)
 
     def whole(self) -> IdentityDictionary:
         """Every tile as one dictionary (kr-dict info, validate and merge; not kr-locate)."""
-        region = self.region(self.tiles)
+        region = self.region(self.tiles, codes=True)
         region.file_bytes = self.bytes
         return region
 
@@ -240,8 +264,9 @@ class TiledDictionary:
 
     def manifest(self) -> dict:
         return {"format": FORMAT, "version": VERSION, "created": self.created, "cell_m": self.cell_m,
-                "grid": "local", "dictionary_version": DICTIONARY_VERSION, "source": self.source,
+                "grid": "local", "dictionary_version": self.dictionary_version, "source": self.source,
                 "detector": self.detector, "association": self.association, "encoder": self.encoder,
+                **({"codebook": self.codebook} if self.codebook is not None else {}),
                 "descriptor_dim": self.descriptor_dim, "next_id": self.next_id,
                 "identities": sum(t.identities for t in self.tiles.values()),
                 "detections": sum(t.detections for t in self.tiles.values()), "views": self.views,
@@ -262,14 +287,18 @@ def whole(dictionary: IdentityDictionary | TiledDictionary) -> IdentityDictionar
 
 
 def write_tiles(dictionary: IdentityDictionary, out: str | Path, cell_m: float = CELL_M, overwrite: bool = False,
-                next_id: int | None = None, kept: TiledDictionary | None = None,
-                rewritten: Iterable[str] = ()) -> TiledDictionary:
+                next_id: int | None = None, kept: TiledDictionary | None = None, rewritten: Iterable[str] = (),
+                version: int = TILE_VERSION, known: dict[bytes, np.ndarray] | None = None) -> TiledDictionary:
     """Split `dictionary`'s identities by the cell of their centre into a tile folder at `out`,
     written as a whole (staged beside it, swapped in when complete). `kept`: a folder whose
     tiles other than `rewritten` are copied in as they are (a merge's untouched ground); their
-    ids must not be `dictionary`'s."""
+    ids must not be `dictionary`'s; its version and codebook are the new folder's. `version` 3:
+    one codebook for every tile (a version-3 dictionary's own, else fitted on its views); `known`:
+    codes to keep, by the bytes of the view they decode to (`TiledDictionary.known_codes`)."""
     if not cell_m > 0 or not math.isfinite(cell_m):
         raise DictionaryError(f"cell size {cell_m} m must be a positive number")
+    if version not in TILE_VERSIONS:
+        raise DictionaryError(f"tile format version {version}: tiles are version {' or '.join(map(str, TILE_VERSIONS))}")
     carried = {} if kept is None else {k: t for k, t in kept.tiles.items() if k not in set(rewritten)}
     if not dictionary.identities and not carried:
         raise DictionaryError(f"{dictionary.path or 'the dictionary'}: no identities to tile")
@@ -282,6 +311,7 @@ def write_tiles(dictionary: IdentityDictionary, out: str | Path, cell_m: float =
     clash = sorted({tile_id(c) for c in groups} & set(carried))
     if clash:
         raise ValueError(f"tiles {', '.join(clash)} are both kept and rewritten")
+    version, quantizer, codebook, known = _codebook(dictionary, version, kept, dict(known or {}))
     ids = max((x.id for x in dictionary.identities), default=-1) + 1
     next_id = max(ids, next_id or 0)
     with atomic_folder(out, overwrite) as tmp:
@@ -292,16 +322,36 @@ def write_tiles(dictionary: IdentityDictionary, out: str | Path, cell_m: float =
         for cell, identities in groups.items():
             part = IdentityDictionary(dictionary.source, dictionary.detector, dictionary.association,
                                       dictionary.encoder, identities, dictionary.created, dictionary.descriptor_dim)
-            data = part.to_text(DICTIONARY_VERSION, with_encoder=False).encode("utf-8")
+            doc = part.to_json(version, quantizer, known)
+            validate(doc)
+            codebook = doc["descriptors"]["codebook"] if version == 3 and codebook is None else codebook
+            data = document_text(tile_document(doc)).encode("utf-8")
             (tmp / tile_file(cell)).write_bytes(data)
             tiles[tile_id(cell)] = Tile(cell, len(identities), sum(len(x.detections) for x in identities),
                                         sum(d.descriptor is not None for x in identities for d in x.detections),
                                         len(data), hashlib.sha256(data).hexdigest())
         tiled = TiledDictionary(Path(out), float(cell_m), dictionary.source, dictionary.detector,
                                 dictionary.association, dictionary.encoder, dictionary.descriptor_dim, next_id,
-                                dict(sorted(tiles.items(), key=lambda kv: kv[1].cell)), dictionary.created)
+                                dict(sorted(tiles.items(), key=lambda kv: kv[1].cell)), version, codebook,
+                                dictionary.created)
         write_json(tmp / MANIFEST, tiled.manifest())
     return tiled
+
+
+def _codebook(dictionary: IdentityDictionary, version: int, kept: TiledDictionary | None,
+              known: dict[bytes, np.ndarray]) -> tuple[int, ProductQuantizer | None, dict | None, dict]:
+    """The new folder's version, the codebook to encode its tiles' views with (and its block, where
+    one is written already) and the codes to keep: a kept folder's, a version-3 dictionary's own,
+    or (None) one fitted on the dictionary's views by its first tile."""
+    if kept is not None:
+        return kept.dictionary_version, kept.quantizer, kept.codebook, known
+    if version == 2:
+        return 2, None, None, known
+    quantized = dictionary.quantized()
+    if quantized is not None:
+        return 3, quantized[0], None, {**quantized[1], **known}
+    views = dictionary.descriptors()[0]
+    return 3, ProductQuantizer.fit(views) if len(views) else None, None, known
 
 
 def merge_into_tiles(tiled: TiledDictionary, other: IdentityDictionary, out: str | Path, distance_m: float = 1.5,
@@ -309,15 +359,18 @@ def merge_into_tiles(tiled: TiledDictionary, other: IdentityDictionary, out: str
     """Merge a flight's dictionary into a tile folder, written at `out`: `merge` (mutual nearest
     ground centres within `distance_m`: one car, one identity) over the tiles within `distance_m`
     of `other`'s identities, which alone can hold a partner; those are re-tiled with `other`'s
-    identities, and the other tiles are copied as they are. Returns (the new folder, the merged
-    region, the tiles it replaced)."""
+    identities (version 3: the new views encoded with the folder's codebook, the others' codes
+    kept), and the other tiles are copied as they are. Returns (the new folder, the merged region,
+    the tiles it replaced)."""
     if not distance_m > 0:
         raise DictionaryError(f"merge distance {distance_m} m must be > 0")
     touched = sorted(tile_id(c) for c in cells_within(_enu(tiled.local_frame(), other), distance_m, tiled.cell_m)
                      if tile_id(c) in tiled.tiles) if other.identities else []
-    region = tiled.region(touched)
+    region = tiled.region(touched, codes=True)
     merged = merge(region, other, distance_m, first_new_id=tiled.next_id)
-    new = write_tiles(merged, out, tiled.cell_m, overwrite, tiled.next_id, kept=tiled, rewritten=touched)
+    quantized = region.quantized()
+    new = write_tiles(merged, out, tiled.cell_m, overwrite, tiled.next_id, kept=tiled, rewritten=touched,
+                      known=None if quantized is None else quantized[1])
     return new, merged, touched
 
 
@@ -361,6 +414,8 @@ def _check_manifest(doc: object) -> None:
     shared = IdentityDictionary(doc["source"], doc["detector"], doc["association"], doc["encoder"], [],
                                 doc["created"], doc["descriptor_dim"])
     validate(shared.to_json())
+    if doc["dictionary_version"] == 3:
+        read_codebook(doc["codebook"], doc["descriptor_dim"], "codebook", doc["views"])
     cell_m, seen = float(doc["cell_m"]), set()
     for k, t in enumerate(doc["tiles"]):
         cell = tuple(t["cell"])

@@ -18,18 +18,19 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from threadpoolctl import threadpool_info, threadpool_limits
 
+from keyregion import threads
 from keyregion.cli.map import main as kr_map
+from keyregion.detection.sources import FileDetections
 from keyregion.dictionary import IdentityDictionary
-from keyregion.distributed import MappingJob, dask_client, map_flights
-from keyregion.encoders import runtime
+from keyregion.distributed import MappingJob, dask_client, map_flights, one_thread
+from keyregion.encoders import OmniModeler
 from keyregion.errors import InputError
 from keyregion.flight import Flight, frame_name
 from keyregion.geo import LocalFrame
 from keyregion.georeference import flight_georeferencer
 from keyregion.mapping import MappingConfig, map_flight
-from keyregion.detection.sources import FileDetections
-from keyregion.encoders import OmniModeler
 from keyregion.tiles import TiledDictionary
 from tests.conftest import DETECTIONS, TINY_ENCODER
 from tests.test_cli_map_locate import one_line, run, summary_of
@@ -38,11 +39,22 @@ from tests.test_cli_map_locate import one_line, run, summary_of
 @pytest.fixture(autouse=True)
 def own_threads():
     """An in-process cluster's workers set this process to one thread (as they should a worker's): put it back."""
-    before = torch.get_num_threads(), cv2.getNumThreads(), runtime.THREADS
+    before = torch.get_num_threads(), cv2.getNumThreads(), threads.ENCODER, blas_threads()
     yield
     torch.set_num_threads(before[0])
     cv2.setNumThreads(before[1])
-    runtime.THREADS = before[2]
+    threads.ENCODER = before[2]
+    threadpool_limits(limits=before[3], user_api="blas")
+
+
+def blas_threads() -> int:
+    return max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=1)
+
+
+def test_a_worker_runs_torch_opencv_blas_and_the_encoder_on_one_thread():
+    threadpool_limits(limits=2, user_api="blas")
+    one_thread()
+    assert (torch.get_num_threads(), cv2.getNumThreads(), threads.ENCODER, blas_threads()) == (1, 1, 1, 1)
 
 
 @pytest.fixture(scope="module")

@@ -112,12 +112,70 @@ def test_a_tile_folder_is_written_whole_or_not_at_all(plain, folder, tmp_path, m
         if len(calls) == 3:
             raise OSError("disk full")
         return original(self, *args, **kwargs)
-    original = IdentityDictionary.to_text
-    monkeypatch.setattr(IdentityDictionary, "to_text", fail_on_the_third)
+    original = IdentityDictionary.to_json   # once a tile
+    monkeypatch.setattr(IdentityDictionary, "to_json", fail_on_the_third)
     with pytest.raises(OSError, match="disk full"):
         write_tiles(plain, folder, 5.0, overwrite=True)
     assert sorted((p.relative_to(folder), p.read_bytes()) for p in folder.rglob("*") if p.is_file()) == before
     assert [p.name for p in folder.parent.iterdir() if p.name.startswith(".")] == []
+
+
+def test_version_3_tiles_hold_only_codes_and_the_manifest_the_one_codebook(plain, folder):
+    manifest = json.loads((folder / MANIFEST).read_text())
+    assert manifest["dictionary_version"] == 3 and manifest["codebook"]["shape"][0] == 4   # 16 numbers: 4 slices
+    for t in manifest["tiles"]:
+        doc = json.loads((folder / t["file"]).read_text())
+        assert doc["version"] == 3 and sorted(doc["descriptors"]) == ["codes", "quantizer"]
+    views, _ = TiledDictionary.load(folder).whole().descriptors()
+    cosines = np.sum(views * plain.descriptors()[0], axis=1)
+    assert cosines.min() > 0.99   # 18 views, as many centroids a slice: all but float16 exact
+
+
+def test_version_2_tiles_are_written_on_request_and_stay_version_2_through_a_merge(plain, tmp_path):
+    tiled = write_tiles(plain, tmp_path / "v2", cell_m=10.0, version=2)
+    assert tiled.codebook is None and "codebook" not in json.loads((tmp_path / "v2" / MANIFEST).read_text())
+    b = saved(second_flight([(10.3, 0.2), (40, 0)]), tmp_path / "b.json")
+    new, _, _ = merge_into_tiles(TiledDictionary.load(tmp_path / "v2"), b, tmp_path / "m2")
+    whole = TiledDictionary.load(tmp_path / "m2").whole()
+    assert new.dictionary_version == 2 and whole.file_version == 2
+    assert np.array_equal(whole.descriptors()[0], merge(plain, b).descriptors()[0])   # float16 as saved: exact
+
+
+@pytest.fixture
+def lossy(monkeypatch):
+    """Two centroids a slice: codes that lose, so that re-encoding a decoded view could move them."""
+    monkeypatch.setattr("keyregion.pq.CENTROIDS", 2)
+
+
+def test_tiling_a_version_3_file_keeps_its_codebook_and_codes(plain, tmp_path, lossy):
+    plain.save(tmp_path / "v3.json", version=3)
+    v3 = IdentityDictionary.load(tmp_path / "v3.json")
+    write_tiles(v3, tmp_path / "t", cell_m=10.0)
+    assert json.loads((tmp_path / "t" / MANIFEST).read_text())["codebook"] == \
+        json.loads((tmp_path / "v3.json").read_text())["descriptors"]["codebook"]
+    whole = TiledDictionary.load(tmp_path / "t").whole()
+    assert np.array_equal(whole.descriptors()[0], v3.descriptors()[0])
+    assert not np.allclose(v3.descriptors()[0], plain.descriptors()[0], atol=1e-2)   # lossy indeed
+    whole.save(tmp_path / "back.json", version=3)   # and back to one file: the same codes again
+    assert (tmp_path / "back.json").read_text().split('"descriptors":')[1] == \
+        (tmp_path / "v3.json").read_text().split('"descriptors":')[1]
+
+
+def test_a_merge_into_version_3_tiles_keeps_the_codes_of_the_views_it_rewrites(plain, tmp_path, lossy):
+    tiled = write_tiles(plain, tmp_path / "t", cell_m=10.0)
+    before = tiled.whole()
+    b = saved(second_flight([(10.3, 0.2), (40, 0)]), tmp_path / "b.json")
+    new, _, touched = merge_into_tiles(TiledDictionary.load(tmp_path / "t"), b, tmp_path / "m")
+    assert "e0_n0" in touched and new.codebook == tiled.codebook
+    after = {(d.flight, d.frame, i.id): d.descriptor for i in new.whole().identities for d in i.detections}
+    for identity in before.identities:   # the first flight's views decode as before: no drift
+        for d in identity.detections:
+            assert np.array_equal(after[0, d.frame, identity.id], d.descriptor)
+    pq = new.quantizer   # the new flight's views: encoded with the folder's codebook
+    joined = next(i for i in new.whole().identities if any(d.flight == 1 for d in i.detections) and i.id == 2)
+    fresh = next(d.descriptor for d in joined.detections if d.flight == 1)
+    original = next(d.descriptor for d in b.identities[0].detections)
+    assert np.array_equal(fresh, pq.decode(pq.encode(original[None]))[0])
 
 
 def corrupt_tile(folder: Path) -> None:
@@ -150,6 +208,11 @@ def edit_manifest(folder: Path, change) -> None:
     (lambda f: edit_manifest(f, lambda d: d["tiles"][0].update(cell=[7, 7])), "tiles[0].id: 'e0_n-2', but cell"),
     (lambda f: edit_manifest(f, lambda d: d["encoder"].pop("layers")), "encoder: missing key 'layers'"),
     (lambda f: rewrite_tile(f, lambda d: d.update(encoder={})), "e0_n0.json: has an encoder of its own"),
+    (lambda f: rewrite_tile(f, lambda d: d["descriptors"].update(codebook={})), "e0_n0.json: has a codebook of its own"),
+    (lambda f: edit_manifest(f, lambda d: d.pop("codebook")), "manifest.json: missing key 'codebook'"),
+    (lambda f: edit_manifest(f, lambda d: d["codebook"].update(shape=[3, 18, 4])), "codebook.shape: [3, 18, 4]"),
+    (lambda f: edit_manifest(f, lambda d: d.update(dictionary_version=2, codebook=None) or d.pop("codebook")),
+     "e0_n-2.json: version 3, but manifest.json says its tiles are version 2"),
     (lambda f: rewrite_tile(f, lambda d: d["identities"][0]["center"].update(lat=40.0)),
      "e0_n0.json: identities[0].center:"),   # the dictionary's own check: a centre off its quad
     (lambda f: edit_manifest(f, lambda d: (d["tiles"][1].update(identities=2), d.update(identities=5))),
@@ -174,7 +237,11 @@ def test_kr_dict_tiles_a_dictionary_and_reads_the_folder_back(plain, tmp_path, c
         assert exit_info.value.code == 0
         summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert summary["identities"] == 6 and summary["tiles"] == 4
-    assert summary["valid"] is True
+    assert summary["valid"] is True and TiledDictionary.load(tmp_path / "t").dictionary_version == 3
+    with pytest.raises(SystemExit) as exit_info:
+        kr_dict(["tile", str(source), "-o", str(tmp_path / "t2"), "--cell-m", "10", "--format-version", "2", "--json"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert exit_info.value.code == 0 and summary["version"] == 2 and summary["bytes_per_identity"] > 0
     b = tmp_path / "b.json"
     second_flight([(10.3, 0.2), (40, 0)]).save(b)
     with pytest.raises(SystemExit) as exit_info:

@@ -41,8 +41,8 @@ K = 5
 BLOCK = 10_000       # identities simulated at once (bounded temporaries)
 REACH_M = 80.0       # once locked, identities searched around the position: kr-locate's reach at 300 ft, about
 EXACT_QUERIES = 200  # queries whose exact neighbours the compact path streams every view for
-SHORT_CODE = 60      # bytes a view in the cold-start inverted lists (a shortlist: the file's 240 bytes rank it)
-SHORTLIST = 200      # views a query shortlisted (50 missed a tenth of the exact 5 at 20 000 identities)
+SHORT_CODE = 160     # bytes a view in the cold-start inverted lists: 320 slices of 3 numbers, 4 bits each
+SHORTLIST = 500      # views a query shortlisted, then ranked by the file's 240-byte codes (see `compact`)
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -120,7 +120,10 @@ def compare(real: np.ndarray, identities: int, queries: int = 500, frame_cars: i
 def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: int = 500, frame_cars: int = 20,
             probes: Sequence[int] = (16,), views: int = 4, seed: int = 0) -> list[dict]:
     """The compact table's rows for `identities`, one per count of `probes`: no float view kept. A cold start shortlists `SHORTLIST` views a query
-    from faiss inverted lists of `SHORT_CODE`-byte PQ codes and ranks them by their dictionary codes
+    from faiss inverted lists of `SHORT_CODE`-byte 4-bit PQ codes, scanned by faiss's SIMD "fast scan", and ranks
+    them by their dictionary codes (on 10⁵ simulated views of 20 real parents, as dense in near-twins as 10⁶
+    identities: recall@5 0.46 in 25 ms a frame, against 0.44 in 44 ms from 8-bit codes of 60 bytes and a
+    shortlist of 200; 240 slices of 4 bits and 600 views, 0.41)
     (keyregion/pq.py, decoded); a locked frame decodes and searches exactly the views of the identities
     within `REACH_M` (`GroundViews`). Recall against exact search on the float views; peak memory is the
     process's; faiss on one thread (the machine is shared). Besides recall, how often the k-NN vote names
@@ -139,16 +142,19 @@ def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: i
         first.append(next(blocks))
     sample = np.concatenate([b[1] for b in first])
     pq = ProductQuantizer.fit(sample, seed=seed)
-    index = faiss.IndexIVFPQ(faiss.IndexFlatIP(dim), dim, lists, SHORT_CODE, 8, faiss.METRIC_INNER_PRODUCT)
+    index = faiss.IndexIVFPQFastScan(faiss.IndexFlatIP(dim), dim, lists, 2 * SHORT_CODE, 4, faiss.METRIC_INNER_PRODUCT)
     index.cp.spherical, index.cp.seed, index.cp.niter = True, seed, 10
     index.train(sample[np.random.default_rng(seed).choice(len(sample), min(len(sample), 32 * lists), False)])
     encoder = faiss.ProductQuantizer(dim, pq.subspaces, 8)   # pq.encode's codes, in faiss's C++: ~3× as fast
     faiss.copy_array_to_vector(pq.centroids.ravel(), encoder.centroids)
     codes = np.empty((n_views, pq.subspaces), np.uint8)   # the dictionary's own codes
+    norms = np.empty(n_views, np.float32)                 # and their decoded norms: ranking a shortlist at half the cost
     asked = np.empty((queries, dim), np.float32)
     for start, block, mine, wanted in itertools.chain(first, blocks):   # one block in memory at a time
         index.add(block)
-        codes[start * views:start * views + len(block)] = encoder.compute_codes(block)
+        rows = slice(start * views, start * views + len(block))
+        codes[rows] = encoder.compute_codes(block)
+        norms[rows] = pq.norms(codes[rows])
         asked[mine] = wanted
     del first, sample
     build = time.perf_counter() - start_time
@@ -165,7 +171,8 @@ def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: i
     def cold_start(q: np.ndarray) -> np.ndarray:
         shortlist = index.search(q, SHORTLIST)[1]
         found = shortlist >= 0
-        sims = np.where(found, pq.cosines(q, codes[np.maximum(shortlist, 0)]), -np.inf)
+        rows = np.maximum(shortlist, 0)
+        sims = np.where(found, pq.cosines(q, codes[rows], norms[rows]), -np.inf)
         best = np.argsort(-sims, axis=1, kind="stable")[:, :K]
         return np.where(np.take_along_axis(found, best, axis=1), np.take_along_axis(shortlist, best, axis=1), -1)
 
