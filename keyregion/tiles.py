@@ -294,7 +294,7 @@ def write_tiles(dictionary: IdentityDictionary, out: str | Path, cell_m: float =
     tiles other than `rewritten` are copied in as they are (a merge's untouched ground); their
     ids must not be `dictionary`'s; its version and codebook are the new folder's. `version` 3:
     one codebook for every tile (a version-3 dictionary's own, else fitted on its views); `known`:
-    codes to keep, by the bytes of the view they decode to (`TiledDictionary.known_codes`)."""
+    codes to keep, by the bytes of the view they decode to (`IdentityDictionary.quantized`)."""
     if not cell_m > 0 or not math.isfinite(cell_m):
         raise DictionaryError(f"cell size {cell_m} m must be a positive number")
     if version not in TILE_VERSIONS:
