@@ -121,9 +121,10 @@ def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: i
             probes: Sequence[int] = (16,), views: int = 4, seed: int = 0) -> list[dict]:
     """The compact table's rows for `identities`, one per count of `probes`: no float view kept. A cold start shortlists `SHORTLIST` views a query
     from faiss inverted lists of `SHORT_CODE`-byte 4-bit PQ codes, scanned by faiss's SIMD "fast scan", and ranks
-    them by their dictionary codes (on 10⁵ simulated views of 20 real parents, as dense in near-twins as 10⁶
-    identities: recall@5 0.46 in 25 ms a frame, against 0.44 in 44 ms from 8-bit codes of 60 bytes and a
-    shortlist of 200; 240 slices of 4 bits and 600 views, 0.41)
+    them by their dictionary codes. At 10⁶ identities: 33 ms a frame, recall@5 0.35; 8-bit codes of 60 bytes
+    (faiss's `IndexIVFPQ`) and a shortlist of 200, 52 ms and 0.42; 240 slices of 4 bits and 600 views, 43 ms and
+    0.33 (on 10⁵ views of 20 real parents the first two had come out 25 ms, 0.46 and 44 ms, 0.44: that proxy
+    has fewer near-twins a parent than 10⁶ identities of 750)
     (keyregion/pq.py, decoded); a locked frame decodes and searches exactly the views of the identities
     within `REACH_M` (`GroundViews`). Recall against exact search on the float views; peak memory is the
     process's; faiss on one thread (the machine is shared). Besides recall, how often the k-NN vote names
