@@ -812,6 +812,9 @@ def fusion_section(work: Path) -> list[str]:
     return lines + [""]
 
 
+DASK_REPEATS = 3   # each worker count's kr-map runs, in turn: one pair on this shared host swung 1.17×–1.57×
+
+
 def scale_section(work: Path) -> list[str]:
     """#17 so far: the dictionary on disk and loaded, tiles against one file, k-NN by size, kr-map on 1 and 2 Dask workers."""
     from keyregion.bench.knn import compare
@@ -841,22 +844,22 @@ def scale_section(work: Path) -> list[str]:
               "the same version:", "",
               "| dictionary | tiles | bytes on disk | per identity | lock rate | mean error | frames/s | track |",
               "|---|---|---|---|---|---|---|---|"]
+    identities = len(d.identities)
     for version, path in ((2, dictionary), (3, v3)):
         tiles = work / f"tiles_v{version}"
         kr("kr-dict", "tile", str(path), "-o", str(tiles), "--cell-m", "100", "--format-version", str(version),
            quiet=False)
         tracks = {}
-        for label, source in ((f"format {version}, one file", path), (f"format {version}, 100 m tiles", tiles)):
-            tracks[label] = work / f"scale_{len(tracks)}_v{version}.csv"
+        for label, source in (("one file", path), ("100 m tiles", tiles)):
+            tracks[label] = work / f"scale_v{version}_{source.name}.csv"
             t = kr("kr-locate", str(setup / "fp2_300ft"), "--dictionary", str(source), "--mode", "key-region",
                    "-o", str(tracks[label]), "--truth", str(setup / "fp2_300ft" / "truth.csv"))
             tiled = source == tiles
             count = len(json.loads((tiles / "manifest.json").read_text())["tiles"]) if tiled else "–"
-            size = sum(f.stat().st_size for f in tiles.rglob("*.json")) if tiled else source.stat().st_size
-            first = next(iter(tracks.values()))
-            same = "" if not tiled else ("byte-identical" if tracks[label].read_bytes() == first.read_bytes()
-                                         else "differs")
-            lines.append(f"| {label} | {count} | {size:,} | {size / len(d.identities) / 1e3:.1f} kB | "
+            size = folder_mb(tiles) * 1e6 if tiled else path.stat().st_size
+            same = "" if not tiled else \
+                ("byte-identical" if tracks[label].read_bytes() == tracks["one file"].read_bytes() else "differs")
+            lines.append(f"| format {version}, {label} | {count} | {size:,.0f} | {size / identities / 1e3:.1f} kB | "
                          f"{t['lock_rate']:.3f} | {t['mean_error_m']:.2f} m | {t['fps']:.2f} | {same} |")
     real, _ = IdentityDictionary.load(dictionary).descriptors()
     rows = [compare(real, n) for n in (1_000, 10_000, 100_000)]
@@ -887,9 +890,6 @@ def scale_section(work: Path) -> list[str]:
     return lines + [""]
 
 
-DASK_REPEATS = 3
-
-
 def knn_section(work: Path) -> list[str]:
     """#17: the compact k-NN path up to 10⁶ identities (simulated views, never all held as floats)."""
     from keyregion.bench.knn import compact
@@ -916,13 +916,15 @@ def knn_lines(rows: list[dict], density: float) -> list[str]:
             "(`python benchmarks/run.py docs/BENCHMARKS.md --only knn`): simulated views (4 an identity, perturbed "
             "from Flight Path #1's real ones), never all held as floats: each view as the dictionary's 240-byte "
             f"product-quantization code, a cold start shortlisting {SHORTLIST} views from faiss inverted lists of "
-            f"{SHORT_CODE}-byte codes (slices of 3 numbers, 4 bits each, scanned by faiss's SIMD 'fast scan'; 16 lists probed) and ranking them by their codes; once locked, only the views "
+            f"{SHORT_CODE}-byte codes (slices of 3 numbers, 4 bits each, scanned by faiss's SIMD 'fast scan'; 16 "
+            "lists probed) and ranking them by their codes; once locked, only the views "
             f"of identities within 80 m of the position (at Flight Path #1's density, {density:.4f} identities/m²) "
             "decoded and searched exactly. Recall@5 is against exact search over the float views (streamed again, "
             "for 200 queries); 'own identity' is how often the 5-NN vote names the identity the query is a view of "
             "('exact': with the float views). Peak memory is the whole process's (Python, torch, the product "
             f"quantizer's training and the benchmark's own buffers included); the index itself holds {held:.2f} GB "
-            f"at {last['identities']:,} identities (per view its code, its shortlist code, an 8-byte id and its code's 4-byte norm).", "",
+            f"at {last['identities']:,} identities (per view its code, its shortlist code, an 8-byte id and its "
+            "code's 4-byte norm).", "",
             "Simulated identities are perturbations of Flight Path #1's real ones (about 750), so past about 10⁴ most "
             "of them are near-twins of others from the same real parent: even exact search names the query's own "
             "identity less and less often ('own identity (exact)'), and recall@5 then measures the order among "

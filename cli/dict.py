@@ -55,7 +55,7 @@ def info(path, png, map_path, as_json) -> None:
                      f"{s['bytes_per_detection']} per detection")
     if isinstance(loaded, TiledDictionary):
         s.update(tiles=len(loaded.tiles), cell_m=loaded.cell_m)
-        smaller = (f" (kr-dict tile --format-version {TILE_VERSION} writes them at a third of the size)"
+        smaller = (f" (kr-dict tile --format-version {TILE_VERSION} writes them at about half the size)"
                    if loaded.dictionary_version < TILE_VERSION else "")
         lines.append(f"{len(loaded.tiles)} tiles of {loaded.cell_m:g} m, at most "
                      f"{max(t.identities for t in loaded.tiles.values())} identities in one; tiles of format "
@@ -165,8 +165,8 @@ def convert(path, output, version, overwrite, as_json) -> None:
               help="Side of a tile's square of ground, metres of the dictionary's local frame.")
 @click.option("--format-version", "version", type=click.Choice([str(v) for v in TILE_VERSIONS]),
               default=str(TILE_VERSION), show_default=True,
-              help="The tiles' format: 3, product-quantized against one codebook in the manifest (~2 kB an "
-                   "identity); 2, float16 descriptors (~3× the size).")
+              help="The tiles' format: 3, product-quantized against one codebook in the manifest (~1.9 kB an "
+                   "identity in the tiles); 2, float16 descriptors (about twice the folder).")
 @overwrite_option
 @json_option
 def tile(path, output, cell_m, version, overwrite, as_json) -> None:

@@ -89,16 +89,20 @@ class ProductQuantizer:
         q, (subspaces, k, width) = len(queries), self.centroids.shape
         slices = np.asarray(queries, np.float32).reshape(q, subspaces, width).transpose(1, 0, 2)
         products = np.matmul(slices, self.centroids.transpose(0, 2, 1)).transpose(1, 0, 2).ravel()   # q × S × K
-        slots = np.asarray(codes, np.int32) + np.arange(0, subspaces * k, k, dtype=np.int32)
+        slots = self._slots(codes)
         dots = np.take(products, slots + (np.arange(q) * subspaces * k)[:, None, None]).sum(axis=2)
         norms = self._norms(slots) if norms is None else norms
         return dots / np.where(norms > 0, norms, 1.0)
 
     def norms(self, codes: np.ndarray) -> np.ndarray:
         """The norm of each code's decoded view before normalisation (slices are disjoint, so its square
-        is the sum of the centroids' squared norms): kept beside codes, it halves `cosines`' work."""
-        return self._norms(np.asarray(codes, np.int32) + np.arange(0, self.centroids.size // self.centroids.shape[2],
-                                                                   self.centroids.shape[1], dtype=np.int32))
+        is the sum of the centroids' squared norms): kept beside the codes, `cosines` saves a fifth."""
+        return self._norms(self._slots(codes))
+
+    def _slots(self, codes: np.ndarray) -> np.ndarray:
+        """Each code's index into the flattened S × K centroid tables."""
+        subspaces, k, _ = self.centroids.shape
+        return np.asarray(codes, np.int32) + np.arange(0, subspaces * k, k, dtype=np.int32)
 
     def _norms(self, slots: np.ndarray) -> np.ndarray:
         return np.sqrt(np.take(np.einsum("skw,skw->sk", self.centroids, self.centroids).ravel(), slots).sum(axis=-1))

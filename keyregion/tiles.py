@@ -48,7 +48,7 @@ from .pq import ProductQuantizer
 FORMAT = "keyregion-tiled-dictionary"
 VERSION = 1
 TILE_VERSIONS = (2, 3)   # the tiles' format, one for a whole folder
-TILE_VERSION = 3         # new folders': product-quantized against the manifest's one codebook (2: float16, 3× the size)
+TILE_VERSION = 3         # new folders': product-quantized, one codebook in the manifest (2: ~2× the folder)
 MANIFEST = "manifest.json"
 SCHEMA_RESOURCE = "schemas/tiles.schema.json"
 CELL_M = 250.0       # default cell side: a parking lot or two, about a 300 ft frame's footprint and a half

@@ -119,13 +119,12 @@ def compare(real: np.ndarray, identities: int, queries: int = 500, frame_cars: i
 
 def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: int = 500, frame_cars: int = 20,
             probes: Sequence[int] = (16,), views: int = 4, seed: int = 0) -> list[dict]:
-    """The compact table's rows for `identities`, one per count of `probes`: no float view kept. A cold start shortlists `SHORTLIST` views a query
-    from faiss inverted lists of `SHORT_CODE`-byte 4-bit PQ codes, scanned by faiss's SIMD "fast scan", and ranks
-    them by their dictionary codes. At 10⁶ identities: 33 ms a frame, recall@5 0.35; 8-bit codes of 60 bytes
-    (faiss's `IndexIVFPQ`) and a shortlist of 200, 52 ms and 0.42; 240 slices of 4 bits and 600 views, 43 ms and
-    0.33 (on 10⁵ views of 20 real parents the first two had come out 25 ms, 0.46 and 44 ms, 0.44: that proxy
-    has fewer near-twins a parent than 10⁶ identities of 750)
-    (keyregion/pq.py, decoded); a locked frame decodes and searches exactly the views of the identities
+    """The compact table's rows for `identities`, one per count of `probes`: no float view kept. A cold start
+    shortlists `SHORTLIST` views a query from faiss inverted lists of `SHORT_CODE`-byte 4-bit PQ codes, scanned
+    by faiss's SIMD "fast scan", and ranks them by their dictionary codes (keyregion/pq.py). At 10⁶ identities
+    that is 33 ms a frame at recall@5 0.35; 8-bit codes of 60 bytes (`IndexIVFPQ`) and 200 views gave 52 ms
+    and 0.42, 700 views 42 ms and 0.37, 240 slices of 4 bits and 600 views 43 ms and 0.33. A locked frame
+    decodes and searches exactly the views of the identities
     within `REACH_M` (`GroundViews`). Recall against exact search on the float views; peak memory is the
     process's; faiss on one thread (the machine is shared). Besides recall, how often the k-NN vote names
     the query's own identity, exactly and compactly: many simulated identities share a real parent
@@ -149,7 +148,7 @@ def compact(real: np.ndarray, identities: int, density_per_m2: float, queries: i
     encoder = faiss.ProductQuantizer(dim, pq.subspaces, 8)   # pq.encode's codes, in faiss's C++: ~3× as fast
     faiss.copy_array_to_vector(pq.centroids.ravel(), encoder.centroids)
     codes = np.empty((n_views, pq.subspaces), np.uint8)   # the dictionary's own codes
-    norms = np.empty(n_views, np.float32)                 # and their decoded norms: ranking a shortlist at half the cost
+    norms = np.empty(n_views, np.float32)                 # and their decoded norms (`ProductQuantizer.norms`)
     asked = np.empty((queries, dim), np.float32)
     for start, block, mine, wanted in itertools.chain(first, blocks):   # one block in memory at a time
         index.add(block)
