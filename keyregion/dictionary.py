@@ -44,7 +44,7 @@ from shapely.geometry import MultiPoint, Point, Polygon
 
 from .errors import InputError
 from .fileio import atomic_open, read_untrusted
-from .formats import ENCODER_FORMAT, ENCODER_VERSION
+from .formats import ENCODER_FORMAT, ENCODER_VERSIONS
 from .geo import LocalFrame
 from .pq import CODEBOOK_DTYPE, ProductQuantizer
 from .text import loads_json
@@ -56,6 +56,9 @@ _VERSIONS_TEXT = ", ".join(map(str, VERSIONS[:-1])) + f" or {VERSIONS[-1]}"
 SCHEMA_RESOURCE = "schemas/dictionary.schema.json"
 DESCRIPTOR_DTYPE = "<f2"   # version 2: float16, 11 significant bits: a cosine of unit rows moves by < 1e-3
 CODE_DTYPE = "|u1"         # version 3: a product-quantization code a slice (the codebook: CODEBOOK_DTYPE)
+ENCODER_DTYPE = "<f4"      # encoder version 2's fitted matrices: float32, as the encoder computes
+MATRICES = {"mean": 1, "unmixing": 2, "words": 2}   # an encoder layer's fitted matrices, and their dimensions
+MAX_ENCODER_NUMBERS = 1 << 24                       # per matrix: checked before a block is inflated
 DESCRIPTOR_DECIMALS = 6    # version 1: ≤ 5e-7 per number, so a cosine moves by < 2e-5 (~7 kB per 960)
 NORM_TOLERANCE = 1e-3      # descriptors are L2-normalised; rounding moves the norm by ~1e-5
 CENTRE_TOLERANCE_M = 0.5   # how far outside its quad an identity's centre may sit
@@ -395,7 +398,7 @@ def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5,
 
 
 def _require_same_encoder(a: IdentityDictionary, b: IdentityDictionary) -> None:
-    if _dumps(a.encoder, sort_keys=True) == _dumps(b.encoder, sort_keys=True):
+    if _dumps(a.encoder, sort_keys=True) == _dumps(b.encoder, sort_keys=True) or _fitted(a.encoder) == _fitted(b.encoder):
         return
     ba, bb = a.encoder.get("backbone", {}), b.encoder.get("backbone", {})
     if ba.get("weights_sha256") != bb.get("weights_sha256"):
@@ -545,8 +548,9 @@ def _check_semantics(doc: dict, encoder_checked: bool = False) -> None:
     if not encoder_checked:
         if encoder["format"] != ENCODER_FORMAT:
             raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
-        if encoder["version"] != ENCODER_VERSION:
-            raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSION}")
+        if encoder["version"] not in ENCODER_VERSIONS:
+            raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads "
+                                  f"{' or '.join(map(str, ENCODER_VERSIONS))}")
         _check_encoder_layers(encoder)
     identities = doc["identities"]
     if not identities:
@@ -595,9 +599,7 @@ def _check_encoder_layers(encoder: dict) -> None:
     taps = encoder["backbone"].get("taps") or {}
     for name, model in models.items():
         where = f"encoder.layers.{name}"
-        mean = _matrix(f"{where}.mean", model["mean"], 1)
-        unmixing = _matrix(f"{where}.unmixing", model["unmixing"], 2)
-        words = _matrix(f"{where}.words", model["words"], 2)
+        mean, unmixing, words = (encoder_matrix(f"{where}.{key}", model[key], ndim) for key, ndim in MATRICES.items())
         channels = taps[name]["channels"] if name in taps else len(mean)
         if len(mean) != channels or unmixing.shape[1] != channels:
             raise DictionaryError(f"{where}: mean of {len(mean)} and unmixing of {unmixing.shape[1]} channels, "
@@ -607,16 +609,42 @@ def _check_encoder_layers(encoder: dict) -> None:
                                   f"{unmixing.shape[0]}")
 
 
-def _matrix(where: str, value: Any, ndim: int) -> np.ndarray:
-    """A list (ndim 1) or list of equal rows (ndim 2) of finite numbers, as an array."""
-    try:
-        array = np.asarray(value, np.float64)
-    except (TypeError, ValueError):
-        array = None
-    if array is None or array.ndim != ndim or not array.size or not np.isfinite(array).all():
-        kind = "a list" if ndim == 1 else "a list of equal-length rows"
-        raise DictionaryError(f"{where}: expected {kind} of finite numbers")
+def encoder_block(matrix: np.ndarray) -> dict:
+    """One fitted matrix of an encoder state (version 2), as the encoder computes with it: float32."""
+    return _encode_array(matrix, ENCODER_DTYPE)
+
+
+def encoder_matrix(where: str, value: Any, ndim: int) -> np.ndarray:
+    """One fitted matrix of an encoder state, float32: an array block (version 2) or a list (ndim 1) or list
+    of equal rows (ndim 2) of numbers (version 1), finite as float32."""
+    if isinstance(value, dict):
+        shape = value.get("shape")
+        if not (isinstance(shape, list) and len(shape) == ndim and all(type(n) is int and n > 0 for n in shape)):
+            raise DictionaryError(f"{where}.shape: {_describe(shape)}, expected {ndim} positive side(s)")
+        if math.prod(shape) > MAX_ENCODER_NUMBERS:
+            raise DictionaryError(f"{where}.shape: {shape}, {math.prod(shape)} numbers, more than an encoder's "
+                                  f"matrix holds (at most {MAX_ENCODER_NUMBERS})")
+        array = _decode_array(value, where, shape, ENCODER_DTYPE, "")
+    else:
+        try:
+            with np.errstate(over="ignore"):   # past float32's range: inf, refused below
+                array = np.asarray(value, np.float64).astype(np.float32)
+        except (TypeError, ValueError):
+            array = None
+        if array is None or array.ndim != ndim or not array.size:
+            kind = "a list" if ndim == 1 else "a list of equal-length rows"
+            raise DictionaryError(f"{where}: expected {kind} of finite numbers")
+    if not np.isfinite(array).all():
+        raise DictionaryError(f"{where}: holds a number that is not finite (as float32)")
     return array
+
+
+def _fitted(encoder: dict) -> dict:
+    """An encoder state with its matrices as their float32 bytes' hashes: one fit compares equal whether it
+    was stored as encoder version 1 or 2 (a dictionary made `--encoder-from` an older one holds version 2)."""
+    layers = {name: {k: (hashlib.sha256(encoder_matrix(k, v, MATRICES[k]).tobytes()).hexdigest() if k in MATRICES
+                         else v) for k, v in model.items()} for name, model in encoder["layers"].items()}
+    return {**{k: v for k, v in encoder.items() if k != "version"}, "layers": layers}
 
 
 def _check_quad(where: str, quad: np.ndarray, centre: np.ndarray) -> None:
@@ -720,7 +748,7 @@ def _check_numbers(where: str, values: list, dim: int) -> None:
         raise DictionaryError(f"{where}: {len(values)} numbers, expected {dim} (descriptor_dim)")
 
 
-_DTYPE_NAMES = {DESCRIPTOR_DTYPE: "float16", CODE_DTYPE: "uint8"}
+_DTYPE_NAMES = {DESCRIPTOR_DTYPE: "float16", CODE_DTYPE: "uint8", ENCODER_DTYPE: "float32"}
 
 
 def _encode_array(array: np.ndarray, dtype: str) -> dict:

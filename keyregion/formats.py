@@ -5,4 +5,5 @@ encoder itself: importing `keyregion.encoders` loads torch, which `kr-dict valid
 """
 
 ENCODER_FORMAT = "keyregion-omni-modeler"
-ENCODER_VERSION = 1
+ENCODER_VERSION = 2           # written: the fitted matrices as float32 array blocks
+ENCODER_VERSIONS = (1, 2)     # read (1: the matrices as lists of numbers)

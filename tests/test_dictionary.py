@@ -22,6 +22,7 @@ from keyregion.dictionary import (
     DictionaryError,
     Identity,
     IdentityDictionary,
+    encoder_block,
     merge,
     rectangle_latlon,
     schema,
@@ -44,12 +45,15 @@ def source(flight: str = "mapping-1") -> dict:
             "altitude_m": 91.44}
 
 
-def fake_encoder(tag: int = 0, sha: str = "ab" * 32) -> dict:
-    """Shaped like OmniModeler.get_state(); the numbers are not a fitted encoder's."""
-    return {"format": "keyregion-omni-modeler", "version": 1, "params": {"n_words": 8, "layers": ["conv3"]},
+def fake_encoder(tag: int = 0, sha: str = "ab" * 32, version: int = 1) -> dict:
+    """Shaped like OmniModeler.get_state() (version 2: its matrices as float32 blocks, as written today; 1: as
+    lists, as written before); the numbers are not a fitted encoder's."""
+    layer = {"mean": [0.0, 1.0], "unmixing": [[1.0, 0.0]], "words": [[float(tag)]]}
+    if version == 2:
+        layer = {k: encoder_block(np.asarray(v, np.float32)) for k, v in layer.items()}
+    return {"format": "keyregion-omni-modeler", "version": version, "params": {"n_words": 8, "layers": ["conv3"]},
             "backbone": {"name": "vgg11", "id": "vgg11-random:seed0", "weights_sha256": sha},
-            "layers": {"conv3": {"mean": [0.0, 1.0], "unmixing": [[1.0, 0.0]], "words": [[float(tag)]],
-                                 "bandwidth": 0.5}}}
+            "layers": {"conv3": {**layer, "bandwidth": 0.5}}}
 
 
 def unit(rng: np.random.Generator, dim: int = DIM) -> np.ndarray:
@@ -609,6 +613,14 @@ def test_merge_refuses_dictionaries_encoded_differently():
         merge(a, second_flight([(0, 0)], encoder=fake_encoder(tag=1)))
     with pytest.raises(DictionaryError, match=r"different backbones.*--encoder-from"):
         merge(a, second_flight([(0, 0)], encoder=fake_encoder(sha="cd" * 32)))
+
+
+def test_merge_takes_one_fit_stored_as_encoder_version_1_and_as_version_2():
+    """kr-map --encoder-from an older dictionary writes its encoder as version 2: the two still merge."""
+    merged = merge(make_dictionary(), second_flight([(0, 0)], encoder=fake_encoder(version=2)))
+    assert merged.encoder["version"] == 1 and len(merged.sources) == 2
+    with pytest.raises(DictionaryError, match="fitted on different crops"):
+        merge(make_dictionary(), second_flight([(0, 0)], encoder=fake_encoder(tag=1, version=2)))
 
 
 def test_merge_refuses_a_distance_that_is_not_positive():

@@ -10,6 +10,7 @@ import pytest
 import torch
 from sklearn.base import clone
 
+from keyregion.dictionary import MATRICES, encoder_matrix
 from keyregion.encoders import BACKBONES, Crop, OmniModeler, load_backbone, load_vgg11, prepare_crop, random_vgg11
 from keyregion.encoders.backbones import backbone_class
 from keyregion.encoders.vgg import TAPS
@@ -127,10 +128,24 @@ def test_is_a_scikit_learn_estimator(fitted):
     assert copy.set_params(n_words=5).n_words == 5
 
 
-def test_state_through_json_reproduces_transform(fitted):
+def test_state_through_json_reproduces_transform_exactly(fitted):
+    """The fitted matrices are float32 and stored as float32: a dictionary's descriptors are what its encoder gives."""
     model, crops = fitted
-    restored = OmniModeler.from_state(json.loads(json.dumps(model.get_state())))
-    assert np.allclose(restored.transform(crops), model.transform(crops), atol=1e-5)
+    state = json.loads(json.dumps(model.get_state()))
+    assert {block["dtype"] for layer in state["layers"].values() for block in layer.values()
+            if isinstance(block, dict)} == {"<f4"}
+    assert np.array_equal(OmniModeler.from_state(state).transform(crops), model.transform(crops))
+
+
+def test_an_encoder_state_of_version_1_still_encodes_alike(fitted):
+    """Version 1 kept the matrices as lists of numbers to 8 significant digits."""
+    model, crops = fitted
+    state = json.loads(json.dumps(model.get_state()))
+    for layer in state["layers"].values():
+        for key, ndim in MATRICES.items():
+            layer[key] = np.vectorize(lambda v: float(f"{v:.8g}"))(encoder_matrix(key, layer[key], ndim)).tolist()
+    state["version"] = 1
+    assert np.allclose(OmniModeler.from_state(state).transform(crops), model.transform(crops), atol=1e-6)
 
 
 def test_state_refuses_another_backbone(fitted):

@@ -24,12 +24,12 @@ from keyregion.cli.locate import main as kr_locate
 from keyregion.cli.map import main as kr_map
 from keyregion.cli.sim import main as kr_sim
 from keyregion.detection.sources import FileDetections
-from keyregion.dictionary import DictionaryError, IdentityDictionary
+from keyregion.dictionary import DictionaryError, IdentityDictionary, encoder_block
 from keyregion.errors import InputError
 from keyregion.flight import Flight
 from keyregion.geo import write_geotiff
 from tests.conftest import DETECTIONS, labels_as_detections
-from tests.test_dictionary import make_dictionary
+from tests.test_dictionary import fake_encoder, make_dictionary
 
 
 def run(main, argv, capfd) -> tuple[int, str, str]:
@@ -426,6 +426,15 @@ def name_other_layer(doc):
     doc["encoder"]["params"]["layers"] = ["conv4"]
 
 
+def version_2(damage):
+    """The encoder as version 2 writes it (float32 blocks), then `damage`d: block → block."""
+    def change(doc):
+        doc["encoder"] = fake_encoder(version=2)
+        layer = doc["encoder"]["layers"]["conv3"]
+        layer["unmixing"] = damage(layer["unmixing"])
+    return change
+
+
 ENCODERS = [
     (set_params(colour_wieght=1.0), "encoder.params: unknown key 'colour_wieght'"),
     (set_params(batch_size=0), "encoder.params.batch_size: 0 is out of range (must be ≥ 1)"),
@@ -433,6 +442,15 @@ ENCODERS = [
     (set_params(assignment="fuzzy"), "encoder.params.assignment: the string 'fuzzy', expected one of soft, hard"),
     (reshape_words, "encoder.layers.conv3.words: rows of 2 letters, but unmixing makes 1"),
     (name_other_layer, "encoder.params.layers: conv4 but encoder.layers has conv3"),
+    (version_2(lambda b: [[1.0, 0.0]]), "encoder.layers.conv3.unmixing: a list of 1, expected an object"),
+    (version_2(lambda b: {**b, "dtype": "<f2"}), "encoder.layers.conv3.unmixing.dtype: the string '<f2', expected '<f4'"),
+    (version_2(lambda b: {**b, "shape": [1 << 13, 1 << 12]}),
+     "encoder.layers.conv3.unmixing.shape: [8192, 4096], 33554432 numbers, more than an encoder's matrix holds"),
+    (version_2(lambda b: {**b, "shape": [2]}),
+     "encoder.layers.conv3.unmixing.shape: a list of 1, expected 2 positive side(s)"),
+    (version_2(lambda b: encoder_block(np.array([[np.inf, 0.0]], np.float32))),
+     "encoder.layers.conv3.unmixing: holds a number that is not finite"),
+    (version_2(lambda b: {**b, "sha256": "0" * 64}), "encoder.layers.conv3.unmixing.sha256: not the hash"),
 ]
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,9 +29,9 @@ from sklearn.cluster import KMeans
 from sklearn.decomposition import FastICA
 from sklearn.exceptions import ConvergenceWarning
 
-from ..dictionary import check_encoder_params
+from ..dictionary import MATRICES, check_encoder_params, encoder_block, encoder_matrix
 from ..errors import InputError
-from ..formats import ENCODER_FORMAT, ENCODER_VERSION
+from ..formats import ENCODER_FORMAT, ENCODER_VERSION, ENCODER_VERSIONS
 from .colour import BINS, centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
@@ -43,7 +43,8 @@ SOFTNESS = 0.1      # soft assignment temperature, as a share of the mean square
 
 @dataclass(frozen=True)
 class LayerModel:
-    """What was fitted for one tapped layer: the letters (unmixing) and the words (codebook)."""
+    """What was fitted for one tapped layer: the letters (unmixing) and the words (codebook), float32 as the
+    encoder computes with them and a dictionary stores them."""
 
     mean: np.ndarray        # C: the samples' mean
     unmixing: np.ndarray    # n_letters × C: FastICA's whitening and unmixing in one matrix
@@ -51,19 +52,13 @@ class LayerModel:
     bandwidth: float        # soft-assignment temperature (SOFTNESS × mean squared distance to the nearest word)
 
     def to_json(self) -> dict:
-        return {k: _round(v) for k, v in asdict(self).items()}
+        return {**{key: encoder_block(getattr(self, key)) for key in MATRICES}, "bandwidth": float(self.bandwidth)}
 
     @classmethod
-    def from_json(cls, d: dict) -> "LayerModel":
-        return cls(np.asarray(d["mean"], np.float64), np.asarray(d["unmixing"], np.float64),
-                   np.asarray(d["words"], np.float64), float(d["bandwidth"]))
-
-
-def _round(value):
-    """Eight significant digits: float32 precision, a third shorter in JSON than repr."""
-    if isinstance(value, np.ndarray):
-        return [_round(v) for v in value] if value.ndim > 1 else [float(f"{v:.8g}") for v in value]
-    return float(f"{value:.8g}")
+    def from_json(cls, d: dict, where: str = "encoder.layers") -> "LayerModel":
+        """Encoder version 2's float32 blocks, or version 1's lists of numbers (rounded to float32)."""
+        return cls(*(encoder_matrix(f"{where}.{key}", d[key], ndim) for key, ndim in MATRICES.items()),
+                   float(d["bandwidth"]))
 
 
 class OmniModeler(TransformerMixin, BaseEstimator):
@@ -199,7 +194,9 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         letters = (samples - ica.mean_) @ ica.components_.T
         km = KMeans(n_clusters=self.n_words, n_init=3, random_state=self.random_state).fit(letters)
         bandwidth = SOFTNESS * float(np.mean(np.min(_sq_dist(letters, km.cluster_centers_), axis=1)))
-        return LayerModel(ica.mean_.copy(), ica.components_.copy(), km.cluster_centers_.copy(), max(bandwidth, 1e-6))
+        # float32, as stored: the flight's own descriptors are exactly what its dictionary's encoder gives
+        return LayerModel(ica.mean_.astype(np.float32), ica.components_.astype(np.float32),
+                          km.cluster_centers_.astype(np.float32), float(max(bandwidth, 1e-6)))
 
     # -- encoding ---------------------------------------------------------------------------
 
@@ -270,8 +267,9 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         if found != ENCODER_FORMAT:
             raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {ENCODER_FORMAT!r})")
-        if state.get("version") != ENCODER_VERSION:
-            raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSION}")
+        if state.get("version") not in ENCODER_VERSIONS:
+            raise InputError(f"Omni-Modeler state version {state.get('version')} is not "
+                             f"{' or '.join(map(str, ENCODER_VERSIONS))}")
         check_encoder_params(state.get("params"))
         expected = state["backbone"]
         params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **state["params"]}
@@ -288,7 +286,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError(f"this encoder was fitted on backbone {expected['id']} (weights sha256 "
                              f"{expected['weights_sha256'][:12]}); {net.backbone_id} differs: pass "
                              f"the same {net.name} weights file (--backbone-weights)")
-        model.layer_models_ = {name: LayerModel.from_json(d) for name, d in state["layers"].items()}
+        model.layer_models_ = {name: LayerModel.from_json(d, f"encoder.layers.{name}") for name, d in state["layers"].items()}
         model.activation_ranges_ = _checked_ranges(expected.get("activation_ranges"))
         return model
 
@@ -305,9 +303,9 @@ class _EncodingLayer:
 
     @classmethod
     def of(cls, model: LayerModel) -> "_EncodingLayer":
-        unmixing_t = model.unmixing.T.astype(np.float32)
-        return cls(unmixing_t, (model.mean @ model.unmixing.T).astype(np.float32), model.words.T.astype(np.float32),
-                   (model.words ** 2).sum(1).astype(np.float32), model.bandwidth)
+        mean, unmixing, words = (np.asarray(m, np.float64) for m in (model.mean, model.unmixing, model.words))
+        return cls(model.unmixing.T.astype(np.float32), (mean @ unmixing.T).astype(np.float32),
+                   model.words.T.astype(np.float32), (words ** 2).sum(1).astype(np.float32), model.bandwidth)
 
 
 def _checked_ranges(ranges) -> dict[str, list[float]] | None:
