@@ -813,6 +813,35 @@ def fusion_section(work: Path) -> list[str]:
 
 
 DASK_REPEATS = 3   # each worker count's kr-map runs, in turn: one pair on this shared host swung 1.17×–1.57×
+CEILING_LOOP = """
+import sys, time, cv2, numpy as np
+from threadpoolctl import threadpool_limits
+cv2.setNumThreads(1)
+rng = np.random.default_rng(0)
+a, image = rng.random((384, 384), dtype=np.float32), rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8)
+with threadpool_limits(1):
+    start = time.perf_counter()
+    for _ in range(int(sys.argv[1])):
+        a = np.tanh(a @ a * 1e-3)
+        cv2.GaussianBlur(image, (9, 9), 2.0)
+    print(time.perf_counter() - start)
+"""
+
+
+def parallel_ceiling(copies: int = 2, reps: int = 1000, repeats: int = 3) -> tuple[float, float]:
+    """Seconds of a fixed single-thread loop (float32 products and a frame-sized blur) alone and with `copies`
+    of it at once, medians of `repeats`: what `copies` single-thread workers can gain on this host at best."""
+    import subprocess
+    import sys
+
+    def run(n: int) -> list[float]:
+        procs = [subprocess.Popen([sys.executable, "-c", CEILING_LOOP, str(reps)], stdout=subprocess.PIPE, text=True)
+                 for _ in range(n)]
+        return [float(p.communicate()[0]) for p in procs]
+
+    alone = float(np.median([run(1)[0] for _ in range(repeats)]))
+    together = float(np.median([max(run(copies)) for _ in range(repeats)]))
+    return alone, together
 
 
 def scale_section(work: Path) -> list[str]:
@@ -887,7 +916,12 @@ def scale_section(work: Path) -> list[str]:
         each = ", ".join(f"{m['seconds']:.1f}" for m in measured)
         lines.append(f"| {workers} | {seconds:.1f} | {each} | {measured[0]['frames'] / seconds:.2f} | "
                      f"{measured[0]['identities']} | {base / seconds:.2f}× |")
-    return lines + [""]
+    alone, together = parallel_ceiling()
+    return lines + ["", "What this host gives two single-thread processes at best, with no keyregion and no Dask in "
+                    "the way: a fixed loop of float32 products and a 1280×720 blur (`parallel_ceiling`), alone "
+                    f"{alone:.2f} s, two copies at once {together:.2f} s each (medians of 3), so two workers can "
+                    f"reach {2 * alone / together:.2f}× one at most here; 1.7× needs each to slow by no more than "
+                    "18 % beside the other.", ""]
 
 
 def knn_section(work: Path) -> list[str]:
@@ -934,7 +968,7 @@ def knn_lines(rows: list[dict], density: float) -> list[str]:
             *("| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows), ""]
 
 
-CITY = (2, 2)   # districts: about 2 400 identities; 4 x 4 (12 000) would take this machine about 80 min
+CITY = (4, 5)   # districts: about 12 000 identities (the real pipeline at ≥ 10⁴, #17), about 75 min on this machine
 
 
 def city_section(work: Path) -> list[str]:
