@@ -44,7 +44,7 @@ from shapely.geometry import MultiPoint, Point, Polygon
 
 from .errors import InputError
 from .fileio import atomic_open, read_untrusted
-from .formats import ENCODER_FORMAT, ENCODER_VERSIONS
+from .formats import ENCODER_FORMAT, ENCODER_VERSIONS, ENCODER_VERSIONS_TEXT
 from .geo import LocalFrame
 from .pq import CODEBOOK_DTYPE, ProductQuantizer
 from .text import loads_json
@@ -398,7 +398,7 @@ def merge(a: IdentityDictionary, b: IdentityDictionary, distance_m: float = 1.5,
 
 
 def _require_same_encoder(a: IdentityDictionary, b: IdentityDictionary) -> None:
-    if _dumps(a.encoder, sort_keys=True) == _dumps(b.encoder, sort_keys=True) or _fitted(a.encoder) == _fitted(b.encoder):
+    if _fitted(a.encoder) == _fitted(b.encoder):
         return
     ba, bb = a.encoder.get("backbone", {}), b.encoder.get("backbone", {})
     if ba.get("weights_sha256") != bb.get("weights_sha256"):
@@ -549,8 +549,7 @@ def _check_semantics(doc: dict, encoder_checked: bool = False) -> None:
         if encoder["format"] != ENCODER_FORMAT:
             raise DictionaryError(f"encoder.format: {encoder['format']!r}, expected {ENCODER_FORMAT!r}")
         if encoder["version"] not in ENCODER_VERSIONS:
-            raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads "
-                                  f"{' or '.join(map(str, ENCODER_VERSIONS))}")
+            raise DictionaryError(f"encoder.version: {encoder['version']}, this keyregion reads {ENCODER_VERSIONS_TEXT}")
         _check_encoder_layers(encoder)
     identities = doc["identities"]
     if not identities:
@@ -894,8 +893,8 @@ def _reject_constant(name: str) -> None:
     raise ValueError(f"{name} is not a JSON number")
 
 
-def _dumps(value: Any, sort_keys: bool = False) -> str:
-    return json.dumps(value, separators=(",", ":"), allow_nan=False, sort_keys=sort_keys)
+def _dumps(value: Any) -> str:
+    return json.dumps(value, separators=(",", ":"), allow_nan=False)
 
 
 def tile_document(doc: dict) -> dict:

@@ -7,3 +7,4 @@ encoder itself: importing `keyregion.encoders` loads torch, which `kr-dict valid
 ENCODER_FORMAT = "keyregion-omni-modeler"
 ENCODER_VERSION = 2           # written: the fitted matrices as float32 array blocks
 ENCODER_VERSIONS = (1, 2)     # read (1: the matrices as lists of numbers)
+ENCODER_VERSIONS_TEXT = " or ".join(map(str, ENCODER_VERSIONS))

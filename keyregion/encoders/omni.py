@@ -31,7 +31,7 @@ from sklearn.exceptions import ConvergenceWarning
 
 from ..dictionary import MATRICES, check_encoder_params, encoder_block, encoder_matrix
 from ..errors import InputError
-from ..formats import ENCODER_FORMAT, ENCODER_VERSION, ENCODER_VERSIONS
+from ..formats import ENCODER_FORMAT, ENCODER_VERSION, ENCODER_VERSIONS, ENCODER_VERSIONS_TEXT
 from .colour import BINS, centre_histogram
 from .crops import DEFAULT_SIZE, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
@@ -268,8 +268,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         if found != ENCODER_FORMAT:
             raise InputError(f"not an Omni-Modeler state (format {found!r}, expected {ENCODER_FORMAT!r})")
         if state.get("version") not in ENCODER_VERSIONS:
-            raise InputError(f"Omni-Modeler state version {state.get('version')} is not "
-                             f"{' or '.join(map(str, ENCODER_VERSIONS))}")
+            raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSIONS_TEXT}")
         check_encoder_params(state.get("params"))
         expected = state["backbone"]
         params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **state["params"]}
