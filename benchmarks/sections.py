@@ -515,6 +515,18 @@ class _BusyCore:
         self.process.wait()
 
 
+def engine_index(work: Path, ref_map: Path, engine: str, *options: str) -> Path:
+    """The map index of keypoint `engine` built with its `options` (KEY=VALUE, those that change the
+    features), once per work folder and apart from any timed run: kr-locate would build a missing one
+    inside its own time."""
+    path = work / ("map_index.npz" if (engine, options) == ("sift", ()) else
+                   f"index_{engine}{''.join('_' + o.replace('=', '-') for o in options)}.npz")
+    if not path.exists():
+        kr("kr-index", str(ref_map), "--matcher", engine, *[a for o in options for a in ("--engine-option", o)],
+           "-o", str(path))
+    return path
+
+
 def speed_section(work: Path) -> list[str]:
     """kr-map and kr-locate per stage: an earlier commit's code and today's in the same run on the same machine,
     quiet and with a core busy. The earlier code is a checkout with its own .venv, named by
@@ -535,9 +547,7 @@ def speed_section(work: Path) -> list[str]:
                                 text=True, check=True).stdout.strip()
         paths = {f"before: {commit}": Path(baseline) / ".venv" / "bin", **paths}
     rows, dictionaries, steps = [], {}, Steps()
-    index = work / "map_index.npz"
-    if not index.exists():   # built once, apart: neither path's kr-map is timed building it
-        kr("kr-index", str(ref_map), "-o", str(index))
+    index = engine_index(work, ref_map, "sift")   # built once, apart: neither path's kr-map is timed building it
 
     def locate(flight: str, *options: str, scripts: Path, busy: bool = False, env: dict | None = None) -> dict:
         with steps.step(f"kr-locate {flight} {' '.join(options[::2])} {scripts} busy={busy} {env or ''}"), \
@@ -563,11 +573,15 @@ def speed_section(work: Path) -> list[str]:
                 rows.append(f"| kr-locate key-region, {flight[4:7]} ft | {path} | {'one busy' if busy else 'quiet'} | "
                             f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f} | "
                             f"{t['fps']:.2f} | {t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
-    for engine in [m for m in ("sift", "xfeat", "lightglue") if m in localizer_modes()]:
+    keypoint_runs = [("sift", "now, --track-mpx 0 (each frame at the map's resolution)", ("--track-mpx", "0"))]
+    keypoint_runs += [(m, "now", ()) for m in ("sift", "xfeat", "lightglue") if m in localizer_modes()]
+    for engine, path, options in keypoint_runs:
         for busy in (False, True) if engine != "lightglue" else (False,):
-            t = locate("fp2_300ft", "--mode", engine, "--map", str(ref_map), scripts=paths["now"], busy=busy)
-            rows.append(f"| kr-locate --mode {engine}, 300 ft | now | {'one busy' if busy else 'quiet'} | register "
-                        f"{1000 * t['stage_seconds']['register']:.0f} | {t['fps']:.2f} | "
+            t = locate("fp2_300ft", "--mode", engine, "--map", str(ref_map), "--index",
+                       str(engine_index(work, ref_map, engine)), *options, scripts=paths["now"], busy=busy)
+            register = 1000 * t["stage_seconds"]["register"]
+            rows.append(f"| kr-locate --mode {engine}, 300 ft | {path} | {'one busy' if busy else 'quiet'} | register "
+                        f"{register:.0f} ({1000 / register:.1f} frames/s tracking) | {t['fps']:.2f} | "
                         f"{t['lock_rate']:.3f}, {t['mean_error_m']:.2f} m |")
     return ["## Speed: per stage, the code path before #15 and today's (same run, same machine)", "",
             f"Machine: {machine()}. Flights of `kr-sim paper` (1280×720); each code path maps Flight Path #1 "
@@ -578,7 +592,9 @@ def speed_section(work: Path) -> list[str]:
             "identities and the descriptors of cars seen in the last frame kept, two re-encoded as a check, "
             "`keyregion/localization/focus.py`). *now, float32 encoder*: `KEYREGION_PRECISION=float32`, today's "
             "dictionary. \"One busy\": a process spinning on one of the cores throughout. kr-locate: median ms "
-            "per frame, detect / encode / match / pose; kr-map: seconds per stage over the flight.", "",
+            "per frame, detect / encode / match / pose; keypoint modes: median ms a registration and the frame "
+            "rate that gives once tracking, against a map index built apart; frames/s: the whole run, start-up and "
+            "cold start included (64 frames); kr-map: seconds per stage over the flight.", "",
             "| command | code path | other load | per stage | frames/s | accuracy (lock, mean error) |",
             "|---|---|---|---|---|---|", *rows,
             "", "Targets (#15): kr-locate key-region ≥ 10 frames/s (≥ 5 with a core busy), kr-map ≥ 5 frames/s, "
@@ -600,7 +616,8 @@ def video_speed_section(work: Path) -> list[str]:
     """kr-locate at the frame rate of a video (5 frames/s: 1.6 m between frames) beside the benchmark's
     1 frame/s, against the default (VGG-11) dictionary and a DISK one; LightGlue's options and threads."""
     setup, steps, rows = paper_setup(work), Steps(), []
-    ref_map, index = setup / "world" / "map.tif", work / "map_index.npz"
+    ref_map = setup / "world" / "map.tif"
+    index = engine_index(work, ref_map, "sift")
     dictionaries = {"VGG-11 (default)": fp1_dictionary(work), "DISK": work / "fp1_disk.json"}
     with steps.step("kr-map --backbone disk"):
         kr("kr-map", str(setup / "fp1_300ft"), "--map", str(ref_map), "--index", str(index), "--backbone", "disk",
@@ -625,16 +642,18 @@ def video_speed_section(work: Path) -> list[str]:
             st = {k: 1000 * v for k, v in t["stage_seconds"].items()}
             rows.append(row(f"key-region, {name} dictionary", flight, busy, t,
                             f"{st['detect']:.0f} / {st['encode']:.0f} / {st['match']:.0f} / {st['pose']:.0f}"))
-    for flight, folder, busy in flights[::2]:
-        t = locate(folder, "--mode", "sift", "--map", str(ref_map), "--index", str(index))
-        rows.append(row("sift", flight, busy, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
-    glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", "aliked", ()),
-            ("lightglue (ALIKED-N16rot), 2 torch threads", "aliked", ("threads=2",)),
-            ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", "xfeat",
-             ("features=xfeat", "clahe=true", "threads=2"))]
-    for what, features, options in glue:
+    for engine in ("sift", "xfeat"):
+        for flight, folder, busy in flights[::2]:
+            t = locate(folder, "--mode", engine, "--map", str(ref_map), "--index", str(engine_index(work, ref_map, engine)))
+            rows.append(row(engine, flight, busy, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
+    glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", ()),
+            ("lightglue (ALIKED-N16rot), 2 torch threads", ("threads=2",)),
+            ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"))]
+    for what, options in glue:
+        features = [o for o in options if not o.startswith("threads=")]   # threads do not change the index
         t = locate(setup / "fp2_300ft", "--mode", "lightglue", "--map", str(ref_map),
-                   "--index", str(work / f"lightglue_{features}.npz"), *[a for o in options for a in ("--engine-option", o)])
+                   "--index", str(engine_index(work, ref_map, "lightglue", *features)),
+                   *[a for o in options for a in ("--engine-option", o)])
         rows.append(row(what, flights[0][0], False, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
     return ["## Speed: kr-locate at a video's frame rate, a DISK dictionary, LightGlue's options (#15, #14)", "",
             f"Machine: {machine()}. `python benchmarks/run.py docs/BENCHMARKS.md --only video_speed`. Flight Path #2 "
@@ -650,7 +669,7 @@ def video_speed_section(work: Path) -> list[str]:
             "threads inside its call; 0, the default, keeps the loop's one).", "",
             "| engine | flight | other load | frames | per stage | frames/s | lock rate | mean error | wrong locks |",
             "|---|---|---|---|---|---|---|---|---|", *rows, "",
-            "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8, accuracy within 5 % of "
+            "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8, XFeat ≥ 5, accuracy within 5 % of "
             "the default's (#15); LightGlue tracking ≤ 0.5 s a 1280×720 frame on 2 cores (#14). DISK stays an "
             "option, not the default: on the re-identification benchmark it is better on the real cross-line "
             "queries and worse on the simulator's (see that section).", ""]

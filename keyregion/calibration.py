@@ -49,6 +49,7 @@ from .camera import (
 )
 from .errors import InputError
 from .flight import Flight, TelemetryRow
+from .geo import angle_between_deg
 from .matchers import MATCHERS, Features, Matcher, make_matcher
 from .robust import fit_homography
 
@@ -250,14 +251,14 @@ def flight_lines(headings_deg: Sequence[float]) -> np.ndarray:
     """A line number per frame: a new line starts where the heading turns by more than 90°."""
     lines = np.zeros(len(headings_deg), int)
     for i in range(1, len(headings_deg)):
-        turn = abs((headings_deg[i] - headings_deg[i - 1] + 180.0) % 360.0 - 180.0)
+        turn = angle_between_deg(headings_deg[i], headings_deg[i - 1])
         lines[i] = lines[i - 1] + (turn > 90.0)
     return lines
 
 
 def is_opposite(heading_a: float, heading_b: float) -> bool:
     """Flown the other way: headings more than 90° apart."""
-    return abs((heading_a - heading_b + 180.0) % 360.0 - 180.0) > 90.0
+    return angle_between_deg(heading_a, heading_b) > 90.0
 
 
 def footprint_overlap(camera: Intrinsics, a: Pose, b: Pose) -> float:

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from .camera import apply_homography
+from .geo import angle_between_deg
 from .robust import fit_homography, fit_similarity
 
 if TYPE_CHECKING:
@@ -171,7 +172,7 @@ def gate_problem(hom: np.ndarray, reg: Registration, expected: Expected, config:
                                max_corner_deviation_deg=cfg.max_corner_deviation_deg)
     if reason or expected.rotation_deg is None or cfg.max_heading_error_deg is None:
         return reason
-    off = abs((reg.rotation_deg - expected.rotation_deg + 180.0) % 360.0 - 180.0)
+    off = angle_between_deg(reg.rotation_deg, expected.rotation_deg)
     if off > cfg.max_heading_error_deg:
         return f"heading {reg.rotation_deg:.0f} deg disagrees with the compass's {expected.rotation_deg:.0f} deg"
     return ""

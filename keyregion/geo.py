@@ -121,6 +121,11 @@ def bearing_deg(lat1: Arr, lon1: Arr, lat2: Arr, lon2: Arr) -> FloatOrArray:
     return float(az) if scalar else az
 
 
+def angle_between_deg(a_deg: float, b_deg: float) -> float:
+    """How far apart two headings or rotations are, in degrees (0..180)."""
+    return abs((a_deg - b_deg + 180.0) % 360.0 - 180.0)
+
+
 def _world_px(zoom: int, tile_size: int) -> float:
     return float(tile_size) * 2.0**zoom
 

@@ -26,6 +26,7 @@ from .camera import Intrinsics
 from .errors import InputError
 from .filtering import Displacement
 from .flight import TelemetryRow
+from .geo import angle_between_deg
 from .localization.pose import rectified_offsets
 from .robust import fit_similarity
 
@@ -188,7 +189,7 @@ class VisualOdometry:
             return Step(False, f"a {abs(turn):.0f}° turn between frames", inliers=k, matches=len(good))
         if last.row.heading_deg is not None and current.row.heading_deg is not None:
             compass = current.row.heading_deg - last.row.heading_deg
-            if abs((-turn - compass + 180.0) % 360.0 - 180.0) > cfg.compass_tolerance_deg:
+            if angle_between_deg(-turn, compass) > cfg.compass_tolerance_deg:
                 return Step(False, f"a {-turn:.0f}° turn between frames where the compass turned {compass:.0f}°",
                             inliers=k, matches=len(good))
         shift = (float(model[0, 2]), float(model[1, 2]))

@@ -29,7 +29,7 @@ import numpy as np
 from .camera import Intrinsics, apply_homography, pose_from_ground_homography
 from .errors import InputError
 from .fitting import Expected, HomographyFitter, Registration, better, frame_center, frame_to_map_points
-from .geo import ReferenceMap
+from .geo import ReferenceMap, angle_between_deg
 from .mapindex import MapIndex, MapWindow, index_engines
 from .matchers import MATCHERS, PAIR_MATCHERS, Features, Matcher, PairMatcher, make_matcher, turn_image
 from .robust import METHODS
@@ -89,6 +89,13 @@ class RegistrarConfig:
     within 18 deg on ilkeston (its gimbal attitude unrecorded, its focal length 9 % off), a fit on
     7 % of a frame at 21 deg and 48 m off.
 
+    Tracking cost: an engine whose descriptions survive a change of scale (`Matcher.scale_invariant`:
+    SIFT) describes a tracked frame at no more than `track_max_mpx` megapixels, matched against the
+    map's own level (None: at the map's resolution). On the simulator's 300 ft flight (853x480 at
+    the map's 0.15 m/px) 0.1 Mpx cut a tracked SIFT registration from 184 to 88 ms with the lock
+    rate and the median error as before (0.97, 0.22 m); at 200 ft (569x320) from 114 to 64 ms, the
+    median error 0.35 -> 0.52 m (docs/BENCHMARKS.md, speed). Cold starts stay at the map's resolution.
+
     Scales: a tracked frame is resized by the scale its last fix measured (on ilkeston 15 % off
     the barometer's: a height above take-off, a focal length from the 35 mm equivalent); without
     a fix, the barometer's ground resolution x each of `gsd_factors` is tried (e.g. (1, 0.8, 1.25))
@@ -121,6 +128,7 @@ class RegistrarConfig:
     max_anisotropy: float = 1.1
     max_heading_error_deg: float | None = 30.0
     max_tilt_deg: float | None = 20.0
+    track_max_mpx: float | None = 0.1
     gsd_factors: tuple[float, ...] = (1.0,)
     reacquire_factors: tuple[float, ...] = (2.0, 4.0)
     recover_cold: bool = True
@@ -134,6 +142,9 @@ class RegistrarConfig:
             raise InputError(f"scale_pyramid must be positive scales, got {self.scale_pyramid}")
         if self.sector_factor <= 1.0:
             raise InputError(f"sector_factor must be > 1 (a sector must hold a footprint), got {self.sector_factor}")
+        if self.track_max_mpx is not None and not self.track_max_mpx > 0:
+            raise InputError(f"track_max_mpx must be > 0 megapixels (None: the map's resolution), got "
+                             f"{self.track_max_mpx}")
         if not self.gsd_factors or min(self.gsd_factors) <= 0 or min(self.reacquire_factors, default=1.0) <= 0:
             raise InputError(f"gsd_factors and reacquire_factors must be positive, got {self.gsd_factors} and "
                              f"{self.reacquire_factors}")
@@ -210,6 +221,19 @@ class Registrar(Protocol):
         frame's rotation."""
 
 
+def compass_turns(turns: tuple[int, ...], heading_deg: float | None, max_error_deg: float | None) -> tuple[int, ...]:
+    """The turns of an engine's sweep worth describing a frame at, given the compass: a rotation
+    the heading gate admits lies within `max_error_deg` of the heading, and the turn nearest it
+    within half the sweep's widest gap, so only turns that close to the heading can give a
+    registration the gate keeps (1 or 2 of 4 quarter turns: XFeat's cold start in a quarter to half the
+    time). All of them without a compass or a gate."""
+    if heading_deg is None or max_error_deg is None or len(turns) < 2:
+        return turns
+    ordered = sorted(t % 360 for t in turns)
+    reach = max(b - a for a, b in zip(ordered, ordered[1:] + [ordered[0] + 360])) / 2.0
+    return tuple(t for t in turns if angle_between_deg(t, heading_deg) <= max_error_deg + reach)
+
+
 def _checked_frame(frame_rgb: np.ndarray, frame_gsd_m: float | None) -> np.ndarray:
     frame = np.asarray(frame_rgb)
     if frame.ndim not in (2, 3) or frame.dtype != np.uint8 or min(frame.shape[:2]) < 16:
@@ -249,22 +273,29 @@ class IndexRegistrar:
         level = next((lv for lv in levels if scale / 2.0**lv <= self.config.max_upsample), levels[-1])
         return level, scale / 2.0**level
 
-    def frame_turns(self, prior: tuple[float, float] | Registration | None) -> tuple[int, ...]:
+    def frame_turns(self, prior: tuple[float, float] | Registration | None,
+                    heading_deg: float | None = None) -> tuple[int, ...]:
         """Turns the frame is described at: none for a rotation-invariant engine; else the
         engine's sweep, or when tracking only its turn nearest the previous frame's heading
-        (frames of one flight turn little between fixes; XFeat then extracts a quarter as much)."""
+        (frames of one flight turn little between fixes; XFeat then extracts a quarter as much),
+        or with a compass the turns its gate leaves (`compass_turns`)."""
         if self.matcher.rotation_invariant:
             return (0,)
         turns = self.matcher.frame_rotations_deg
         if isinstance(prior, Registration):
-            return (min(turns, key=lambda t: abs((t - prior.rotation_deg + 180.0) % 360.0 - 180.0)),)
-        return turns
+            return (min(turns, key=lambda t: angle_between_deg(t, prior.rotation_deg)),)
+        return compass_turns(turns, heading_deg, self.config.max_heading_error_deg)
 
-    def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...]) -> list[_View]:
+    def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...],
+               max_pixels: float | None = None) -> list[_View]:
+        """The frame's features at each scale (resized to the index level's resolution, or to
+        `max_pixels` where that is fewer) and each turn."""
         h, w = frame.shape[:2]
         views = []
         for scale in scales:
             level, f = self._level_for(scale)
+            if max_pixels is not None and w * h * f * f > max_pixels:
+                f = math.sqrt(max_pixels / (w * h))
             size = (max(1, round(w * f)), max(1, round(h * f)))
             interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
             resized = cv2.resize(frame, size, interpolation=interp) if f != 1 else frame
@@ -331,8 +362,10 @@ class IndexRegistrar:
             scales = [expected * f for f in cfg.gsd_factors]
         else:
             scales = list(cfg.scale_pyramid)
+        budget = cfg.track_max_mpx if isinstance(prior, Registration) and self.matcher.scale_invariant else None
         best: Registration | None = None
-        for view in self._views(frame, scales, self.frame_turns(prior)):
+        for view in self._views(frame, scales, self.frame_turns(prior, heading_deg),
+                                None if budget is None else budget * 1e6):
             gate = Expected(view.scale if expected is None else expected, heading_deg)
             footprint = self._footprint_radius(view, size)
             track_radius = footprint + cfg.track_margin_px
@@ -387,7 +420,7 @@ class WindowRegistrar:
         self.fitter = HomographyFitter(self.config)
 
     def _hypotheses(self, prior: tuple[float, float] | Registration, size: tuple[int, int],
-                    frame_gsd_m: float | None) -> tuple[list[np.ndarray], float] | str:
+                    frame_gsd_m: float | None, heading_deg: float | None) -> tuple[list[np.ndarray], float] | str:
         """Frame px -> map px homographies to render windows with, and the expected scale; or why none."""
         if isinstance(prior, Registration):
             if not prior.ok:
@@ -399,7 +432,9 @@ class WindowRegistrar:
         w, h = size
         centre = np.array([[1.0, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1]])
         hyps = []
-        for deg in (0,) if self.matcher.rotation_invariant else self.matcher.frame_rotations_deg:
+        turns = (0,) if self.matcher.rotation_invariant else \
+            compass_turns(self.matcher.frame_rotations_deg, heading_deg, self.config.max_heading_error_deg)
+        for deg in turns:
             c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
             hyps.append(np.array([[scale * c, -scale * s, prior[0]], [scale * s, scale * c, prior[1]], [0, 0, 1]])
                         @ centre)
@@ -431,7 +466,7 @@ class WindowRegistrar:
         frame = _checked_frame(frame_rgb, frame_gsd_m)
         size = (frame.shape[1], frame.shape[0])
         base = {"mode": "cold" if prior is None else "track", "frame_size": size}
-        found = COLD_START_HELP if prior is None else self._hypotheses(prior, size, frame_gsd_m)
+        found = COLD_START_HELP if prior is None else self._hypotheses(prior, size, frame_gsd_m, heading_deg)
         if isinstance(found, str):
             return Registration(False, found, seconds=time.perf_counter() - start, **base)
         hyps, scale = found

@@ -156,6 +156,16 @@ def test_a_tracked_frame_is_described_only_at_the_turn_nearest_its_last_heading(
     assert registrar.frame_turns(tracked) == (90,) and registrar.frame_turns((250.0, 270.0)) == (0, 90, 180, 270)
 
 
+def test_a_cold_start_with_a_compass_describes_the_frame_only_at_the_turn_it_points_to(matcher, texture):
+    registrar = IndexRegistrar(MapIndex.build(_map(texture), matcher, INDEX))
+    hom = _true_homography((250.0, 270.0), angle_deg=100.0, scale=0.9)
+    assert registrar.frame_turns(None, heading_deg=95.0) == (90,)
+    reg = registrar.register(_warp(texture, hom), None, 0.9 * MAP_GSD, heading_deg=95.0)
+    assert reg.ok, reg.reason
+    assert reg.frame_features <= matcher.config.top_k
+    assert _corner_error(reg, hom) < 1.5
+
+
 def test_the_default_xfeat_sees_clahe_grey_and_still_registers_a_turned_frame(matcher, texture):
     default = make_matcher("xfeat")
     assert default.preprocess.clahe and default.fingerprint() != matcher.fingerprint()
@@ -164,3 +174,26 @@ def test_the_default_xfeat_sees_clahe_grey_and_still_registers_a_turned_frame(ma
     reg = registrar.register(_warp(texture, hom), None, 0.9 * MAP_GSD)
     assert reg.ok, reg.reason
     assert _corner_error(reg, hom) < 3.0
+
+
+@pytest.mark.parametrize("block", [1 << 22, 1000])
+def test_mutual_nearest_in_blocks_pairs_what_the_whole_similarity_matrix_pairs(monkeypatch, block):
+    rng = np.random.default_rng(3)
+    a, b = (rng.normal(size=(n, 8)).astype(np.float32) for n in (300, 500))
+    a[:40] = b[100:140] + rng.normal(scale=0.01, size=(40, 8))   # 40 true pairs among noise
+    a, b = a / np.linalg.norm(a, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True)
+    monkeypatch.setattr(xfeat_module, "_MATCH_BLOCK", block)   # 1000: a block of 2 rows, 150 blocks
+    sim = a @ b.T
+    ab, ba = sim.argmax(axis=1), sim.argmax(axis=0)
+    expected = [(i, j) for i, j in enumerate(ab) if ba[j] == i]
+    pairs = xfeat_module.mutual_nearest(a, b)
+    assert [tuple(p) for p in pairs] == expected
+    assert {(i, 100 + i) for i in range(40)} <= set(expected)
+    strong = xfeat_module.mutual_nearest(a, b, min_sim=0.99)
+    assert {tuple(p) for p in strong} == {(i, j) for i, j in expected if sim[i, j] > 0.99}
+
+
+def test_mutual_nearest_gives_a_tied_column_to_its_first_row():
+    a = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]], np.float32)
+    b = np.array([[1.0, 0.0], [0.0, 1.0]], np.float32)
+    assert xfeat_module.mutual_nearest(a, b).tolist() == [[0, 0], [2, 1]]

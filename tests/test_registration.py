@@ -18,7 +18,8 @@ from keyregion.geo import ReferenceMap
 from keyregion.mapindex import IndexConfig, MapIndex
 from keyregion.matchers import MATCHERS, Features, SiftMatcher, make_matcher, parse_engine_options, radius_nms
 from keyregion.registration import (IndexRegistrar, RegistrarConfig, Registration, Tracker, camera_position,
-                                    frame_center, frame_to_map_points, make_registrar, registrar_engines)
+                                    compass_turns, frame_center, frame_to_map_points, make_registrar,
+                                    registrar_engines)
 
 MAP_GSD = 0.5
 FRAME_W, FRAME_H = 320, 240
@@ -114,6 +115,41 @@ def test_a_frame_coarser_than_the_map_uses_the_coarse_level(world):
     reg = IndexRegistrar(index, matcher).register(_warp(image, hom), frame_gsd_m=1.8 * MAP_GSD)
     assert reg.ok and reg.level == 1, reg.reason
     assert _corner_error(reg, hom) < 2.0
+
+
+@pytest.mark.parametrize("scale_invariant", [True, False])
+def test_a_tracked_frame_is_described_within_the_pixel_budget_by_a_scale_invariant_engine(world, frame,
+                                                                                           scale_invariant):
+    _, _, matcher, index = world
+    image, hom = frame
+    sizes = []
+
+    class Spy(SiftMatcher):
+        def extract(self, img, max_features=None):
+            sizes.append(img.shape[0] * img.shape[1])
+            return super().extract(img, max_features)
+
+    Spy.scale_invariant = scale_invariant
+    registrar = IndexRegistrar(index, Spy(matcher.config), RegistrarConfig(track_max_mpx=0.03))
+    cold = registrar.register(image, frame_gsd_m=0.9 * MAP_GSD)
+    tracked = registrar.register(image, cold, 0.9 * MAP_GSD)
+    assert cold.ok and tracked.ok, (cold.reason, tracked.reason)
+    assert sizes[0] == round(FRAME_W * 0.9) * round(FRAME_H * 0.9)  # a cold start at the map's resolution
+    assert (sizes[1] <= 0.03e6) == scale_invariant
+    assert _corner_error(tracked, hom) < 2.0
+
+
+@pytest.mark.parametrize(("heading", "gate", "turns", "expected"), [
+    (100.0, 30.0, (0, 90, 180, 270), (90,)),
+    (135.0, 30.0, (0, 90, 180, 270), (90, 180)),
+    (350.0, 30.0, (0, 90, 180, 270), (0,)),
+    (100.0, 30.0, (0, 45, 90, 135, 180, 225, 270, 315), (90, 135)),
+    (None, 30.0, (0, 90, 180, 270), (0, 90, 180, 270)),
+    (100.0, None, (0, 90, 180, 270), (0, 90, 180, 270)),
+    (100.0, 30.0, (0,), (0,)),
+])
+def test_a_compass_leaves_only_the_turns_whose_registrations_its_gate_can_keep(heading, gate, turns, expected):
+    assert compass_turns(turns, heading, gate) == expected
 
 
 def test_rotation_sweep_maps_keypoints_back_to_the_frame(world, frame):

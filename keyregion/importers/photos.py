@@ -25,7 +25,7 @@ from ..camera import Intrinsics
 from ..errors import InputError
 from ..fileio import atomic_folder
 from ..flight import TelemetryRow, jpeg_problem
-from ..geo import bearing_deg, ground_distance_m
+from ..geo import angle_between_deg, bearing_deg, ground_distance_m
 from .common import (
     PHOTO_SUFFIXES,
     FrameWriter,
@@ -295,7 +295,7 @@ def _heights(photos: Sequence[Photo], reference: HeightReference | None, src_dir
 
 def _turn_deg(a: float | None, b: float | None) -> float:
     """How far heading b turns from a (180 where either is unknown)."""
-    return 180.0 if a is None or b is None else abs((b - a + 180.0) % 360.0 - 180.0)
+    return 180.0 if a is None or b is None else angle_between_deg(b, a)
 
 
 def track_headings(positions: Sequence[tuple[float, float] | None]) -> list[float | None]:

@@ -26,6 +26,7 @@ import numpy as np
 from ..camera import Intrinsics, Pose, pose_from_ground_homography, rotation_enu_from_camera
 from ..errors import InputError
 from ..flight import TelemetryRow
+from ..geo import angle_between_deg
 from ..robust import fit_homography, fit_similarity
 from .config import LocateConfig
 from .identities import Match
@@ -206,7 +207,7 @@ def implausible(height_m: float, heading_deg: float, row: TelemetryRow, inliers:
     if not 5.0 < height_m < 2000.0:
         return f"implausible height {height_m:.0f} m"
     if config.heading_tolerance_deg is not None and row.heading_deg is not None:
-        off = abs((heading_deg - row.heading_deg + 180.0) % 360.0 - 180.0)
+        off = angle_between_deg(heading_deg, row.heading_deg)
         if off > config.heading_tolerance_deg:
             return f"heading {heading_deg:.0f}° disagrees with the compass's {row.heading_deg:.0f}°"
     return ""

@@ -161,8 +161,8 @@ class Engine(ABC):
     whether its descriptions survive a rotation.
 
     Subclasses set `name` (the registry key), `config_class` (a frozen dataclass of their
-    knobs), `default_preprocess` (chosen by measurement for that engine) and
-    `rotation_invariant`.
+    knobs), `default_preprocess` (chosen by measurement for that engine), `rotation_invariant`
+    and `scale_invariant`.
     """
 
     name: ClassVar[str]
@@ -171,6 +171,9 @@ class Engine(ABC):
     rotation_invariant: ClassVar[bool] = True
     """False: what the engine sees changes with the image's rotation, so a frame of unknown
     heading must be tried at the turns of `frame_rotations_deg` against a north-up map."""
+    scale_invariant: ClassVar[bool] = False
+    """True: an image described at another resolution still matches (a scale-space detector:
+    SIFT), so a tracked frame may be described smaller than the map (`RegistrarConfig.track_max_mpx`)."""
 
     def __init__(self, config: object | None = None, preprocess: Preprocess | None = None) -> None:
         self.config = self.config_class() if config is None else config

@@ -56,6 +56,7 @@ class SiftMatcher(Matcher):
     name = "sift"
     config_class = SiftConfig
     default_preprocess = Preprocess(clahe=True)
+    scale_invariant = True
     query_options: ClassVar[frozenset[str]] = frozenset(
         {"nfeatures", "root_sift", "ratio", "flann_trees", "flann_checks", "seed"})
     config: SiftConfig

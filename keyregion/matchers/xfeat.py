@@ -110,32 +110,32 @@ def _load_model(path: Path, sha256: str):
     return _models[sha256]
 
 
-def _best(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each row of x, the index of the most similar row of y and that similarity (blocked)."""
-    idx, sim = np.empty(len(x), np.int64), np.empty(len(x), np.float32)
-    rows = max(1, _MATCH_BLOCK // len(y))
-    for start in range(0, len(x), rows):
-        block = x[start:start + rows] @ y.T
-        best = block.argmax(axis=1)
-        idx[start:start + rows], sim[start:start + rows] = best, block[np.arange(len(best)), best]
-    return idx, sim
-
-
 def mutual_nearest(a: np.ndarray, b: np.ndarray, min_sim: float = 0.0) -> np.ndarray:
     """(M, 2) index pairs (i, j) where b[j] is a[i]'s most similar row and a[i] b[j]'s (dot
-    products of unit vectors), with a similarity above `min_sim` when that is > 0. The
-    similarity matrix is computed in blocks, never whole (numpy's BLAS with a row-wise argmax
-    was twice as fast as torch here)."""
+    products of unit vectors), with a similarity above `min_sim` when that is > 0; ties go to
+    the first row, as argmax's. The similarity matrix is computed once, in blocks of rows of `a`,
+    never whole: each block gives its rows' best and raises each column's best so far, and a
+    pair is mutual where its similarity is its column's best. numpy's BLAS with a row-wise
+    argmax was twice as fast as torch here, and one product instead of one per direction (a
+    column-wise max, not argmax) halved an XFeat cold start's matching."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), np.int64)
     a = np.ascontiguousarray(a, np.float32)
     b = np.ascontiguousarray(b, np.float32)
-    nn_ab, sim_ab = _best(a, b)
-    nn_ba, _ = _best(b, a)
-    keep = nn_ba[nn_ab] == np.arange(len(a))
+    nn_ab, sim_ab = np.empty(len(a), np.int64), np.empty(len(a), np.float32)
+    best_of_b = np.full(len(b), -np.inf, np.float32)
+    rows = max(1, _MATCH_BLOCK // len(b))
+    for start in range(0, len(a), rows):
+        block = a[start:start + rows] @ b.T
+        best = block.argmax(axis=1)
+        nn_ab[start:start + len(best)], sim_ab[start:start + len(best)] = best, block[np.arange(len(best)), best]
+        np.maximum(best_of_b, block.max(axis=0), out=best_of_b)
+    keep = sim_ab >= best_of_b[nn_ab]
     if min_sim > 0:
         keep &= sim_ab > min_sim
     rows = np.flatnonzero(keep)
+    _, first = np.unique(nn_ab[rows], return_index=True)   # a tie for a column's best: its first row
+    rows = np.sort(rows[first])
     return np.column_stack([rows, nn_ab[rows]]).astype(np.int64)
 
 
