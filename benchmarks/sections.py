@@ -669,8 +669,8 @@ def video_speed_section(work: Path) -> list[str]:
             "threads inside its call; 0, the default, keeps the loop's one).", "",
             "| engine | flight | other load | frames | per stage | frames/s | lock rate | mean error | wrong locks |",
             "|---|---|---|---|---|---|---|---|---|", *rows, "",
-            "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8, XFeat ≥ 5, accuracy within 5 % of "
-            "the default's (#15); LightGlue tracking ≤ 0.5 s a 1280×720 frame on 2 cores (#14). DISK stays an "
+            "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8, XFeat ≥ 5, accuracy "
+            "within 5 % of the default's (#15); LightGlue tracking ≤ 0.5 s a 1280×720 frame on 2 cores (#14). DISK stays an "
             "option, not the default: on the re-identification benchmark it is better on the real cross-line "
             "queries and worse on the simulator's (see that section).", ""]
 
