@@ -39,7 +39,7 @@ from .encoders import Crop, OmniModeler
 from .errors import InputError
 from .flight import Flight
 from .geo import ReferenceMap
-from .georeference import FrameGeoref, Georeferencer, flight_georeferencer
+from .georeference import MAPPING_REGISTRAR, FrameGeoref, Georeferencer, flight_georeferencer
 from .mapping import (MappingConfig, MappingResult, encoded_views, flight_dictionary, flight_identities,
                       ground_detections, view_crops)
 from .progress import bar as progress_bar
@@ -177,7 +177,7 @@ def _ref_map(path: Path | None) -> ReferenceMap | None:
 
 @functools.lru_cache(maxsize=2)
 def _registrar(map_path: Path, index_path: Path) -> Registrar:
-    return make_registrar("sift", _ref_map(map_path), index=index_path)
+    return make_registrar("sift", _ref_map(map_path), index=index_path, config=MAPPING_REGISTRAR)
 
 
 @functools.lru_cache(maxsize=4)

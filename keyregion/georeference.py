@@ -23,7 +23,7 @@ from .camera import Intrinsics, Pose, apply_homography, image_to_ground_homograp
 from .errors import InputError
 from .flight import Flight, TelemetryRow
 from .geo import LocalFrame, ReferenceMap
-from .registration import Registrar, Registration, Tracker, frame_to_map_points, make_registrar
+from .registration import Registrar, RegistrarConfig, Registration, Tracker, frame_to_map_points, make_registrar
 
 GEOREF_METHODS = ("keypoints", "telemetry")
 
@@ -143,6 +143,12 @@ class Georeferencer:
         return from_registration(row.frame, self._tracker(image, gsd), self.ref_map, self.frame)
 
 
+MAPPING_REGISTRAR = RegistrarConfig(track_max_mpx=None)
+"""Keypoint georeferencing describes every frame at the map's resolution: the dictionary's ground
+positions come from these registrations, made once, so they get the precision kr-locate's
+tracking trades for speed (`RegistrarConfig.track_max_mpx`)."""
+
+
 def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | None = None,
                          index_path: str | Path | None = None, progress: bool = False,
                          calibrate: CalibrationConfig | None = None, engine: str = "sift") -> Georeferencer:
@@ -154,7 +160,8 @@ def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | No
         if ref_map is None:
             raise InputError("--georef keypoints needs a reference map (--map MAP); without one use --georef telemetry")
         return Georeferencer.keypoints(flight.camera, ref_map,
-                                       make_registrar(engine, ref_map, index=index_path, progress=progress))
+                                       make_registrar(engine, ref_map, index=index_path, progress=progress,
+                                                      config=MAPPING_REGISTRAR))
     origin = next(((r.lat, r.lon) for r in flight.telemetry if r.lat is not None and r.lon is not None), None)
     if origin is None:
         raise InputError(f"{flight.root}: telemetry.csv has no GPS positions, which --georef telemetry needs; "

@@ -92,9 +92,12 @@ class RegistrarConfig:
     Tracking cost: an engine whose descriptions survive a change of scale (`Matcher.scale_invariant`:
     SIFT) describes a tracked frame at no more than `track_max_mpx` megapixels, matched against the
     map's own level (None: at the map's resolution). On the simulator's 300 ft flight (853x480 at
-    the map's 0.15 m/px) 0.1 Mpx cut a tracked SIFT registration from 184 to 88 ms with the lock
-    rate and the median error as before (0.97, 0.22 m); at 200 ft (569x320) from 114 to 64 ms, the
-    median error 0.35 -> 0.52 m (docs/BENCHMARKS.md, speed). Cold starts stay at the map's resolution.
+    the map's 0.15 m/px) 0.1 Mpx cut a tracked SIFT registration from 196 to 89 ms, 0.97 of the
+    frames locked against 0.95, the mean error 0.90 m against 0.87 m; at 200 ft (569x320) 120 -> 64
+    ms, the median error 0.35 -> 0.52 m. On ilkeston's real cross-line check the lock rate stayed
+    79 %, the median and p90 errors fell, and 3 of 15 locks against 1 came out past 10 m, on a line
+    whose every fix is ~9 m off (docs/BENCHMARKS.md). Cold starts, and kr-map's georeferencing
+    (`georeference.MAPPING_REGISTRAR`), stay at the map's resolution.
 
     Scales: a tracked frame is resized by the scale its last fix measured (on ilkeston 15 % off
     the barometer's: a height above take-off, a focal length from the 35 mm equivalent); without
@@ -221,19 +224,6 @@ class Registrar(Protocol):
         frame's rotation."""
 
 
-def compass_turns(turns: tuple[int, ...], heading_deg: float | None, max_error_deg: float | None) -> tuple[int, ...]:
-    """The turns of an engine's sweep worth describing a frame at, given the compass: a rotation
-    the heading gate admits lies within `max_error_deg` of the heading, and the turn nearest it
-    within half the sweep's widest gap, so only turns that close to the heading can give a
-    registration the gate keeps (1 or 2 of 4 quarter turns: XFeat's cold start in a quarter to half the
-    time). All of them without a compass or a gate."""
-    if heading_deg is None or max_error_deg is None or len(turns) < 2:
-        return turns
-    ordered = sorted(t % 360 for t in turns)
-    reach = max(b - a for a, b in zip(ordered, ordered[1:] + [ordered[0] + 360])) / 2.0
-    return tuple(t for t in turns if angle_between_deg(t, heading_deg) <= max_error_deg + reach)
-
-
 def _checked_frame(frame_rgb: np.ndarray, frame_gsd_m: float | None) -> np.ndarray:
     frame = np.asarray(frame_rgb)
     if frame.ndim not in (2, 3) or frame.dtype != np.uint8 or min(frame.shape[:2]) < 16:
@@ -273,18 +263,18 @@ class IndexRegistrar:
         level = next((lv for lv in levels if scale / 2.0**lv <= self.config.max_upsample), levels[-1])
         return level, scale / 2.0**level
 
-    def frame_turns(self, prior: tuple[float, float] | Registration | None,
-                    heading_deg: float | None = None) -> tuple[int, ...]:
+    def frame_turns(self, prior: tuple[float, float] | Registration | None) -> tuple[int, ...]:
         """Turns the frame is described at: none for a rotation-invariant engine; else the
         engine's sweep, or when tracking only its turn nearest the previous frame's heading
-        (frames of one flight turn little between fixes; XFeat then extracts a quarter as much),
-        or with a compass the turns its gate leaves (`compass_turns`)."""
+        (frames of one flight turn little between fixes; XFeat then extracts a quarter as much).
+        Not narrowed by the compass at a cold start: on ilkeston that let XFeat lock a frame 25 m
+        off (the other turns' descriptors, competing for each map feature, had kept it out)."""
         if self.matcher.rotation_invariant:
             return (0,)
         turns = self.matcher.frame_rotations_deg
         if isinstance(prior, Registration):
             return (min(turns, key=lambda t: angle_between_deg(t, prior.rotation_deg)),)
-        return compass_turns(turns, heading_deg, self.config.max_heading_error_deg)
+        return turns
 
     def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...],
                max_pixels: float | None = None) -> list[_View]:
@@ -364,7 +354,7 @@ class IndexRegistrar:
             scales = list(cfg.scale_pyramid)
         budget = cfg.track_max_mpx if isinstance(prior, Registration) and self.matcher.scale_invariant else None
         best: Registration | None = None
-        for view in self._views(frame, scales, self.frame_turns(prior, heading_deg),
+        for view in self._views(frame, scales, self.frame_turns(prior),
                                 None if budget is None else budget * 1e6):
             gate = Expected(view.scale if expected is None else expected, heading_deg)
             footprint = self._footprint_radius(view, size)
@@ -420,7 +410,7 @@ class WindowRegistrar:
         self.fitter = HomographyFitter(self.config)
 
     def _hypotheses(self, prior: tuple[float, float] | Registration, size: tuple[int, int],
-                    frame_gsd_m: float | None, heading_deg: float | None) -> tuple[list[np.ndarray], float] | str:
+                    frame_gsd_m: float | None) -> tuple[list[np.ndarray], float] | str:
         """Frame px -> map px homographies to render windows with, and the expected scale; or why none."""
         if isinstance(prior, Registration):
             if not prior.ok:
@@ -432,9 +422,7 @@ class WindowRegistrar:
         w, h = size
         centre = np.array([[1.0, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1]])
         hyps = []
-        turns = (0,) if self.matcher.rotation_invariant else \
-            compass_turns(self.matcher.frame_rotations_deg, heading_deg, self.config.max_heading_error_deg)
-        for deg in turns:
+        for deg in (0,) if self.matcher.rotation_invariant else self.matcher.frame_rotations_deg:
             c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
             hyps.append(np.array([[scale * c, -scale * s, prior[0]], [scale * s, scale * c, prior[1]], [0, 0, 1]])
                         @ centre)
@@ -466,7 +454,7 @@ class WindowRegistrar:
         frame = _checked_frame(frame_rgb, frame_gsd_m)
         size = (frame.shape[1], frame.shape[0])
         base = {"mode": "cold" if prior is None else "track", "frame_size": size}
-        found = COLD_START_HELP if prior is None else self._hypotheses(prior, size, frame_gsd_m, heading_deg)
+        found = COLD_START_HELP if prior is None else self._hypotheses(prior, size, frame_gsd_m)
         if isinstance(found, str):
             return Registration(False, found, seconds=time.perf_counter() - start, **base)
         hyps, scale = found

@@ -18,7 +18,7 @@ from keyregion.geo import LocalFrame, ReferenceMap
 from keyregion.georeference import (Georeferencer, box_corners, flight_georeferencer,
                                     from_registration, from_telemetry, project_box, telemetry_pose)
 from keyregion.mapindex import MapIndex
-from keyregion.registration import Registration
+from keyregion.registration import RegistrarConfig, Registration
 from tests.test_registration import _map, _texture
 
 ORIGIN = LocalFrame(40.0471, -83.1287)
@@ -165,6 +165,15 @@ def test_keypoint_georeferencing_picks_its_engine_by_name(tmp_path):
         flight_georeferencer("keypoints", flight, ref_map, engine="orb")
     with pytest.raises(InputError, match="starts cold"):  # a dense matcher's registrar needs a prior
         Georeferencer("keypoints", CAMERA, ORIGIN, ref_map, SimpleNamespace(needs_prior=True))
+
+
+def test_keypoint_georeferencing_describes_tracked_frames_at_the_maps_resolution(tmp_path):
+    """The dictionary's positions come from these fits: none of kr-locate's tracking budget (on Flight
+    Path #1 it moved 200 ft key-region from 0.859 locked and 0.51 m to 0.844 and 0.57 m)."""
+    georef = flight_georeferencer("keypoints", _flight([row_at(0.0, 0.0)]), _map(_texture(256, seed=2)),
+                                  tmp_path / "index.npz")
+    assert georef._tracker.registrar.config.track_max_mpx is None
+    assert RegistrarConfig().track_max_mpx is not None   # kr-locate's default
 
 
 def test_an_unknown_georeferencing_method_is_an_input_error():

@@ -156,16 +156,6 @@ def test_a_tracked_frame_is_described_only_at_the_turn_nearest_its_last_heading(
     assert registrar.frame_turns(tracked) == (90,) and registrar.frame_turns((250.0, 270.0)) == (0, 90, 180, 270)
 
 
-def test_a_cold_start_with_a_compass_describes_the_frame_only_at_the_turn_it_points_to(matcher, texture):
-    registrar = IndexRegistrar(MapIndex.build(_map(texture), matcher, INDEX))
-    hom = _true_homography((250.0, 270.0), angle_deg=100.0, scale=0.9)
-    assert registrar.frame_turns(None, heading_deg=95.0) == (90,)
-    reg = registrar.register(_warp(texture, hom), None, 0.9 * MAP_GSD, heading_deg=95.0)
-    assert reg.ok, reg.reason
-    assert reg.frame_features <= matcher.config.top_k
-    assert _corner_error(reg, hom) < 1.5
-
-
 def test_the_default_xfeat_sees_clahe_grey_and_still_registers_a_turned_frame(matcher, texture):
     default = make_matcher("xfeat")
     assert default.preprocess.clahe and default.fingerprint() != matcher.fingerprint()

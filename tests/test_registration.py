@@ -18,8 +18,7 @@ from keyregion.geo import ReferenceMap
 from keyregion.mapindex import IndexConfig, MapIndex
 from keyregion.matchers import MATCHERS, Features, SiftMatcher, make_matcher, parse_engine_options, radius_nms
 from keyregion.registration import (IndexRegistrar, RegistrarConfig, Registration, Tracker, camera_position,
-                                    compass_turns, frame_center, frame_to_map_points, make_registrar,
-                                    registrar_engines)
+                                    frame_center, frame_to_map_points, make_registrar, registrar_engines)
 
 MAP_GSD = 0.5
 FRAME_W, FRAME_H = 320, 240
@@ -137,19 +136,6 @@ def test_a_tracked_frame_is_described_within_the_pixel_budget_by_a_scale_invaria
     assert sizes[0] == round(FRAME_W * 0.9) * round(FRAME_H * 0.9)  # a cold start at the map's resolution
     assert (sizes[1] <= 0.03e6) == scale_invariant
     assert _corner_error(tracked, hom) < 2.0
-
-
-@pytest.mark.parametrize(("heading", "gate", "turns", "expected"), [
-    (100.0, 30.0, (0, 90, 180, 270), (90,)),
-    (135.0, 30.0, (0, 90, 180, 270), (90, 180)),
-    (350.0, 30.0, (0, 90, 180, 270), (0,)),
-    (100.0, 30.0, (0, 45, 90, 135, 180, 225, 270, 315), (90, 135)),
-    (None, 30.0, (0, 90, 180, 270), (0, 90, 180, 270)),
-    (100.0, None, (0, 90, 180, 270), (0, 90, 180, 270)),
-    (100.0, 30.0, (0,), (0,)),
-])
-def test_a_compass_leaves_only_the_turns_whose_registrations_its_gate_can_keep(heading, gate, turns, expected):
-    assert compass_turns(turns, heading, gate) == expected
 
 
 def test_rotation_sweep_maps_keypoints_back_to_the_frame(world, frame):

@@ -30,6 +30,7 @@ from ..geo import ReferenceMap
 from ..georeference import flight_georeferencer
 from ..localization import build_localizer, locate_flight
 from ..mosaic import MosaicConfig, build_mosaic, georeference_frames
+from ..registration import RegistrarConfig
 from ..plots import plot_track, save_png
 from ..tracks import TrackPoint, with_errors
 from .flights import (WRONG_LOCK_M, Score, Split, cross_line_splits, exif_max_width, flight_photo_lines,
@@ -37,7 +38,10 @@ from .flights import (WRONG_LOCK_M, Score, Split, cross_line_splits, exif_max_wi
 from .ilkeston import MAX_WIDTH as ILKESTON_WIDTH
 from .tables import Column, Table
 
-ENGINES = ("sift", "xfeat", "lightglue")
+ENGINES = {"sift": ("sift", None), "sift --track-mpx 0": ("sift", RegistrarConfig(track_max_mpx=None)),
+           "xfeat": ("xfeat", None), "lightglue": ("lightglue", None)}
+"""Row label → (engine, its registrar's settings; None: kr-locate's defaults). SIFT twice: with the
+tracking budget of the default and with every frame at the mosaic's resolution."""
 
 
 @dataclass
@@ -74,19 +78,21 @@ def truth_of(flight: Flight, frames: Sequence[int]) -> list[TruthRow]:
             if r.frame in frames]
 
 
-def locate_line(engine: str, target: Path, ref_map: ReferenceMap, truth: list[TruthRow], png: Path,
+def locate_line(label: str, target: Path, ref_map: ReferenceMap, truth: list[TruthRow], png: Path,
                 split: Split) -> EngineRun:
-    """Localize a GPS-blanked line against `ref_map` with one keypoint engine, as kr-locate does."""
+    """Localize a GPS-blanked line against `ref_map` with one keypoint engine (`ENGINES[label]`), as
+    kr-locate does."""
     flight = Flight.open(target)
+    engine, registrar = ENGINES[label]
     start = time.perf_counter()
-    localizer = build_localizer(engine, flight.camera, ref_map=ref_map)
+    localizer = build_localizer(engine, flight.camera, ref_map=ref_map, registrar=registrar)
     index_s = time.perf_counter() - start
     start = time.perf_counter()
     points = [r.point for r in locate_flight(flight, localizer, progress=False)]
     per_frame = (time.perf_counter() - start) / max(len(points), 1)
     points = with_errors(points, truth)
     plot_track(png, points, truth, ref_map)
-    return EngineRun(engine, split, points, per_frame, index_s, png)
+    return EngineRun(label, split, points, per_frame, index_s, png)
 
 
 COLUMNS = [Column("engine"), Column("mosaic lines"), Column("localized line"), Column("frames"),
@@ -115,7 +121,11 @@ def engine_rows(runs: Sequence[EngineRun]) -> list[list]:
     return rows
 
 
-def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence[str] = ENGINES,
+def _slug(label: str) -> str:
+    return "_".join(label.replace("-", " ").split())
+
+
+def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence[str] = tuple(ENGINES),
                         targets: Sequence[int] | None = None,
                         notes: Sequence[str] = ()) -> tuple[Table, list[EngineRun]]:
     """Each target line (default: every line of at least two photos) localized by every engine against a
@@ -132,8 +142,8 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
         target = sub_flight(flight, list(lines[split.target]), work / f"{split.tag}_loc", gps=False)
         truth = truth_of(flight, lines[split.target])
         ref_map = ReferenceMap.open(path)
-        runs += [locate_line(engine, target, ref_map, truth, work / f"{split.tag}_{engine}_track.png", split)
-                 for engine in engines]
+        runs += [locate_line(label, target, ref_map, truth, work / f"{split.tag}_{_slug(label)}_track.png", split)
+                 for label in engines]
     c = flight.camera
     protocol = ("Per split: the other lines mosaicked by `kr-mosaic MAPLINES --georef telemetry` (self-calibrated; "
                 "**the mapping lines' EXIF GPS places them**, as a mapping flight's GPS may), then the line localized "
