@@ -277,15 +277,15 @@ class IndexRegistrar:
         return turns
 
     def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...],
-               max_pixels: float | None = None) -> list[_View]:
+               max_mpx: float | None = None) -> list[_View]:
         """The frame's features at each scale (resized to the index level's resolution, or to
-        `max_pixels` where that is fewer) and each turn."""
+        `max_mpx` megapixels where that is fewer) and each turn."""
         h, w = frame.shape[:2]
         views = []
         for scale in scales:
             level, f = self._level_for(scale)
-            if max_pixels is not None and w * h * f * f > max_pixels:
-                f = math.sqrt(max_pixels / (w * h))
+            if max_mpx is not None and w * h * f * f > max_mpx * 1e6:
+                f = math.sqrt(max_mpx * 1e6 / (w * h))
             size = (max(1, round(w * f)), max(1, round(h * f)))
             interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
             resized = cv2.resize(frame, size, interpolation=interp) if f != 1 else frame
@@ -354,8 +354,7 @@ class IndexRegistrar:
             scales = list(cfg.scale_pyramid)
         budget = cfg.track_max_mpx if isinstance(prior, Registration) and self.matcher.scale_invariant else None
         best: Registration | None = None
-        for view in self._views(frame, scales, self.frame_turns(prior),
-                                None if budget is None else budget * 1e6):
+        for view in self._views(frame, scales, self.frame_turns(prior), budget):
             gate = Expected(view.scale if expected is None else expected, heading_deg)
             footprint = self._footprint_radius(view, size)
             track_radius = footprint + cfg.track_margin_px

@@ -124,9 +124,9 @@ def mutual_nearest(a: np.ndarray, b: np.ndarray, min_sim: float = 0.0) -> np.nda
     b = np.ascontiguousarray(b, np.float32)
     nn_ab, sim_ab = np.empty(len(a), np.int64), np.empty(len(a), np.float32)
     best_of_b = np.full(len(b), -np.inf, np.float32)
-    rows = max(1, _MATCH_BLOCK // len(b))
-    for start in range(0, len(a), rows):
-        block = a[start:start + rows] @ b.T
+    step = max(1, _MATCH_BLOCK // len(b))   # rows of `a` a block
+    for start in range(0, len(a), step):
+        block = a[start:start + step] @ b.T
         best = block.argmax(axis=1)
         nn_ab[start:start + len(best)], sim_ab[start:start + len(best)] = best, block[np.arange(len(best)), best]
         np.maximum(best_of_b, block.max(axis=0), out=best_of_b)
