@@ -8,10 +8,11 @@ from keyregion.camera import Intrinsics
 from keyregion.detection import SliceConfig
 from keyregion.detection.sliced import Detection, detect_in_window
 from keyregion.flight import TelemetryRow
-from keyregion.localization import Fix, FocusConfig, Prior, predicted_ground
+from keyregion.localization import Fix, FocusConfig, LocateConfig, Prior, predicted_ground
 from keyregion.localization.focus import (DescriptorMemory, detection_window, frame_shift, image_points,
                                           slice_grid)
-from keyregion.localization.loop import _locate
+from keyregion.localization.localizers import KeyRegionLocalizer
+from keyregion.localization.loop import _locate, turned
 from tests.test_detection_sahi import RedBlobModel
 
 CAMERA = Intrinsics.from_fov(1280, 720, 70.0)
@@ -40,8 +41,19 @@ def test_among_windows_of_one_cost_the_one_holding_the_last_frames_cars_wins():
     identities = np.vstack([left, right])
     assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24) == (0, 0, 512, 512)
     assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (768, 0, 1280, 512)
-    # never a dearer window for them
-    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (0, 0, 512, 512)
+
+
+def test_a_dearer_window_is_taken_only_when_the_cars_it_keeps_save_more_encoding_than_its_slices_cost():
+    rng = np.random.default_rng(2)
+    left, right = rng.uniform([40, 40], [470, 470], (26, 2)), rng.uniform([810, 40], [1240, 470], (22, 2))
+    # only the left slice holds identities; the last frame's cars lie in the right one
+    # ten kept cars save ten encodings, two more slices cost three: the whole top row
+    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (0, 0, 1280, 512)
+    # two kept cars do not pay for two more slices
+    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:2]) == (0, 0, 512, 512)
+    # nor anything when slices are dear
+    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10], slice_encodes=8.0) == \
+        (0, 0, 512, 512)
 
 
 def test_no_window_when_only_the_whole_frame_holds_enough_cars():
@@ -150,3 +162,55 @@ def test_a_window_without_a_fix_is_followed_by_the_whole_frame():
                            TelemetryRow(0, 0.0, alt_m=90.0), Prior((0.0, 0.0), 1.0, 0.0))
     assert fix.ok and detections.windows == [(0, 0, 512, 512), None] and localizer.seen == [1, 2] and len(dets) == 2
     assert seconds["encode"] == pytest.approx(0.5)      # both passes are counted
+
+
+def test_the_compass_turns_the_heading_by_a_turn_and_not_by_its_noise():
+    assert turned(100.0, 350.0, 20.0) == pytest.approx(130.0)      # through north: +30°
+    assert turned(10.0, 90.0, 0.0) == pytest.approx(280.0)
+    assert turned(100.0, 160.0, 163.0) == 100.0                     # 3°: the compass's noise, not a turn
+    assert turned(None, 160.0, 250.0) is None and turned(100.0, None, 250.0) == 100.0
+
+
+def test_memory_recalls_the_cars_of_a_frame_whose_heading_is_a_few_degrees_off_the_fix():
+    rng = np.random.default_rng(4)
+    before = parking_lot(rng) * np.array([2.2, 1.0])             # 57 m × 24 m of cars
+    before -= before.mean(axis=0)
+    memory = DescriptorMemory(FocusConfig())
+    memory.remember(before, np.eye(len(before), dtype=np.float32))
+    order = rng.permutation(len(before))[:20]
+    turn = np.radians(2.0)   # a compass turn of 2° more than the fix's: 1 m at the frame's edge
+    rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    recalled = memory.recall(before[order] @ rotation.T + np.array([0.8, 1.1]), sigma_m=1.8)
+    assert len(recalled) >= 18 and all(order[q] == j for q, j in recalled.items())   # a shift alone: 11–15
+
+
+class _Encoder:
+    """Stands in for the backbone: each car's descriptor at a set cosine to its kept one."""
+
+    def __init__(self, cosines: dict[int, float]) -> None:
+        self.cosines, self.calls = cosines, []
+
+    def __call__(self, image, dets, gsd):
+        self.calls.append([int(d.bbox[0]) for d in dets])
+        out = np.zeros((len(dets), 8), np.float32)
+        for i, d in enumerate(dets):
+            q = int(d.bbox[0])
+            c = self.cosines.get(q, 0.0)
+            out[i, q], out[i, 4 + q] = c, np.sqrt(1.0 - c * c)
+        return out
+
+
+@pytest.mark.parametrize("cosines, kept", [((0.7, 0.95), True), ((0.5, 0.6), False)])
+def test_kept_descriptors_stand_when_the_re_encoded_checks_agree_on_average(cosines, kept):
+    localizer = object.__new__(KeyRegionLocalizer)
+    localizer.config, localizer.camera = LocateConfig(), CAMERA
+    localizer.memory = DescriptorMemory(FocusConfig())
+    localizer.memory.remember(np.zeros((4, 2)), np.eye(4, 8, dtype=np.float32))
+    localizer._encode = encoder = _Encoder({0: cosines[0], 1: cosines[1], 2: 0.3, 3: 0.3})
+    dets = [Detection((float(q), 0.0, q + 10.0, 5.0), 0.9) for q in range(4)]
+    out = localizer._descriptors(np.zeros((8, 8, 3), np.uint8), dets, {q: q for q in range(4)},
+                                 TelemetryRow(0, 0.0, alt_m=90.0))
+    assert encoder.calls[0] == [0, 1]                              # the two strongest recalled cars checked
+    assert (out[2:] @ np.eye(4, 8, dtype=np.float32)[2:].T).diagonal() == pytest.approx([1.0, 1.0] if kept else
+                                                                                        [0.3, 0.3], abs=1e-6)
+    assert encoder.calls[1:] == ([] if kept else [[2, 3]])

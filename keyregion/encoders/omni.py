@@ -119,6 +119,13 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             self._network = load_backbone(self.backbone, self.backbone_weights, self.backbone_seed)
         return self._network
 
+    def ready(self) -> "OmniModeler":
+        """The backbone's runtime for these crops loaded and run once now, not at the first crop: an
+        ONNX Runtime session takes ~1 s to build, which a live flight's first frame should not wait for."""
+        width, height = self.crop_size
+        self.network.tap(np.zeros((1, height, width, 3), np.uint8), self.tapped, getattr(self, "activation_ranges_", None))
+        return self
+
     # -- crops and features -----------------------------------------------------------------
 
     def prepare(self, image: np.ndarray, bbox_xyxy: tuple[float, float, float, float] | None = None,

@@ -97,6 +97,7 @@ class KeyRegionLocalizer:
             raise InputError(f"{dictionary.path or 'dictionary'}: descriptor_dim {dictionary.descriptor_dim} is not the "
                              f"length of its encoder's descriptors ({self.encoder.output_dim}); the file is damaged: "
                              "map the flight again")
+        self.encoder.ready()
         self.frame = dictionary.local_frame()
         # the mapping flight's height sizes the search around a prior when the barometer is silent
         self.mapping_height_m: float | None = dictionary.source.get("altitude_m")
@@ -124,7 +125,7 @@ class KeyRegionLocalizer:
             return None
         uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)]
         return detection_window(uv, cam.width, cam.height, slicing.slice_size, slicing.overlap,
-                                cfg.min_identities, cfg.margin_px, kept_uv)
+                                cfg.min_identities, cfg.margin_px, kept_uv, self.config.max_queries, cfg.slice_encodes)
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
@@ -182,7 +183,9 @@ class KeyRegionLocalizer:
     def _descriptors(self, image: np.ndarray, dets: Sequence[Detection], recalled: dict[int, int],
                      row: TelemetryRow) -> np.ndarray:
         """Each car's descriptor: kept from the last frame for the `recalled` cars when the `verify`
-        strongest of them still look the same, else encoded now."""
+        strongest of them still look the same on average, else encoded now. On average: a slip by a
+        parking space moves every check to another car, while one car seen through a turn can fall
+        to a cosine of 0.7 alone (on Flight Path #2 four of its 64 frames were re-encoded for that)."""
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         checks = list(recalled)[: self.config.focus.verify]
         fresh = [q for q in range(len(dets)) if q not in recalled or q in checks]
@@ -191,7 +194,8 @@ class KeyRegionLocalizer:
         out = np.empty((len(dets), (kept if encoded is None else encoded).shape[1]), np.float32)
         if fresh:
             out[fresh] = encoded
-        if recalled and all(out[q] @ kept[recalled[q]] >= self.config.focus.min_cosine for q in checks):
+        if recalled and (not checks or np.mean([out[q] @ kept[recalled[q]] for q in checks])
+                         >= self.config.focus.min_cosine):
             for q, j in recalled.items():
                 if q not in checks:
                     out[q] = kept[j]

@@ -78,13 +78,16 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
             odometry: VisualOdometry | None) -> Iterator[FrameResult]:
     with per_frame_threads():   # see threads.py
         bar = progress_bar(frames, desc="kr-locate", unit="frame", total=total, disable=not progress)
-        locked, status, heading = 0, "nofix", None
+        locked, status, heading, compass = 0, "nofix", None, None
         for row, image in bar:
             start = time.perf_counter()
             displacement = odometry.measure(image, row) if odometry is not None else None
             odometry_s = time.perf_counter() - start
             if odometry is not None and odometry.heading_deg is not None:
                 heading = odometry.heading_deg   # this frame's, turned on from the last one's
+            else:
+                heading = turned(heading, compass, row.heading_deg)
+            compass = row.heading_deg
             near = track.predict(row.time_s) if status in ("lock", "coast") else None
             if near is not None:
                 prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
@@ -106,6 +109,23 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
             locked += status == "lock"
             bar.set_postfix(locked=locked)
             yield FrameResult(fix, point, seconds, tuple(dets), image)
+
+
+COMPASS_TURN_DEG = 10.0
+"""A compass change worth believing between two frames: its noise is a few degrees a reading
+(the simulator's 2°), so a smaller change is mostly noise, while a survey turns by 30–90°."""
+
+
+def turned(heading_deg: float | None, compass_before: float | None, compass_now: float | None) -> float | None:
+    """The last frame's heading, turned by as much as the compass turned since where that is a
+    turn (`COMPASS_TURN_DEG`): at a survey's turn, 1 s apart, the heading changes by up to 90°,
+    and a prior that kept the old one put every car of the frame metres from where it is. The
+    compass's bias (declination, the airframe's own field) is in both readings and cancels; its
+    absolute value is never used."""
+    if heading_deg is None or compass_before is None or compass_now is None:
+        return heading_deg
+    change = (compass_now - compass_before + 180.0) % 360.0 - 180.0
+    return (heading_deg + change) % 360.0 if abs(change) >= COMPASS_TURN_DEG else heading_deg
 
 
 def _sources(localizer: Localizer, fix: Fix, state) -> str:
