@@ -210,6 +210,7 @@ class TrackFilter:
         self._rejecting_since: float | None = None
         self._rejected: list[tuple[float, Measurement]] = []   # successive rejected fixes, the newest last
         self._heading: float | None = None
+        self._cruise_mps = 0.0   # the speed at the last step without a turn
 
     def _check_time(self, time_s: float, strict: bool) -> float:
         _finite("time_s", time_s)
@@ -225,15 +226,30 @@ class TrackFilter:
                                    order_by_dim=False)
         return f, q
 
-    def predict(self, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Predicted mean (e, n) and its 2x2 covariance at `time_s`, leaving the filter unchanged.
+    def _turning(self, p: np.ndarray, turn_deg: float) -> np.ndarray:
+        """The covariance with the velocity made as uncertain as a turn of `turn_deg` makes it: a
+        constant-velocity prediction through a survey's 90° turn at 8 m/s lands ~11 m off, where
+        the gate of a locked track is a few metres. Only the spread grows: a multicopter need not
+        fly where it points, so the velocity itself is not turned. The speed is the larger of the
+        estimate's and the cruise's before the turn began: a fix made half-way through a turn
+        leaves the estimate short (a 97° turn at 9 m/s left 5 m/s, and the next 27° of it 11 m off)."""
+        if not turn_deg:
+            return p
+        speed = max(float(np.hypot(*self._kf.x[2:])), self._cruise_mps)
+        p = p.copy()
+        p[2:, 2:] += np.eye(2) * (2.0 * speed * math.sin(math.radians(abs(turn_deg)) / 2.0)) ** 2
+        return p
+
+    def predict(self, time_s: float, turn_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """Predicted mean (e, n) and its 2x2 covariance at `time_s`, leaving the filter unchanged;
+        `turn_deg`: the compass's turn since the last step (`geo.compass_turn`).
 
         For the caller to gate candidate fixes; None before the first fix (nothing to gate on).
         """
         time_s = self._check_time(time_s, strict=False)
         if self._kf is None:
             return None
-        x, p = self._kf.x, self._kf.P
+        x, p = self._kf.x, self._turning(self._kf.P, turn_deg)
         if time_s > self._time:
             f, q = self._motion(time_s - self._time)
             x, p = kf_predict(x, p, F=f, Q=q)
@@ -322,9 +338,10 @@ class TrackFilter:
         return True
 
     def step(self, time_s: float, measurement: Measurement | None,
-             displacement: Displacement | None = None) -> FilterState:
-        """Advance to `time_s` (strictly after the previous step), fuse `displacement` (the motion
-        since the previous step) and then `measurement`, each if it passes its gate."""
+             displacement: Displacement | None = None, turn_deg: float = 0.0) -> FilterState:
+        """Advance to `time_s` (strictly after the previous step; `turn_deg`, the compass's turn
+        since, widens the prediction), fuse `displacement` (the motion since the previous step)
+        and then `measurement`, each if it passes its gate."""
         time_s = self._check_time(time_s, strict=True)
         accepted, moved, innovation = False, False, None
         if self._kf is None or self._lapsed(time_s):  # no track, or one that already said nofix: nothing to gate on
@@ -332,6 +349,7 @@ class TrackFilter:
                 self._start(measurement)
                 accepted = True
         else:
+            self._kf.P = self._turning(self._kf.P, turn_deg)
             before = (self._kf.x.copy(), self._kf.P.copy())
             f, q = self._motion(time_s - self._time)
             self._kf.predict(F=f, Q=q)
@@ -358,6 +376,8 @@ class TrackFilter:
         if status == "nofix":
             return FilterState(time_s, status, accepted, innovation_m=innovation)
         x, p = self._kf.x, self._kf.P
+        if not turn_deg:
+            self._cruise_mps = float(np.hypot(*x[2:]))
         return FilterState(time_s, status, accepted, moved, e=float(x[0]), n=float(x[1]), ve=float(x[2]),
                            vn=float(x[3]), sigma_m=math.sqrt((p[0, 0] + p[1, 1]) / 2.0), innovation_m=innovation,
                            heading_deg=self._heading, speed_sigma_mps=math.sqrt((p[2, 2] + p[3, 3]) / 2.0))

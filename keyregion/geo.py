@@ -126,6 +126,27 @@ def angle_between_deg(a_deg: float, b_deg: float) -> float:
     return abs((a_deg - b_deg + 180.0) % 360.0 - 180.0)
 
 
+COMPASS_TURN_DEG = 10.0
+"""A compass change worth believing between two frames: its noise is a few degrees a reading
+(the simulator's 2°), so a smaller change is mostly noise, while a survey turns by 30–90°."""
+
+
+def compass_turn(compass_before: float | None, compass_now: float | None) -> float:
+    """How far the compass turned between two frames (signed degrees, clockwise), where that is a
+    turn (`COMPASS_TURN_DEG`), else 0. The compass's bias (declination, the airframe's own field)
+    is in both readings and cancels; its absolute value is not used."""
+    if compass_before is None or compass_now is None:
+        return 0.0
+    change = (compass_now - compass_before + 180.0) % 360.0 - 180.0
+    return change if abs(change) >= COMPASS_TURN_DEG else 0.0
+
+
+def turned(heading_deg: float | None, compass_before: float | None, compass_now: float | None) -> float | None:
+    """A heading (or a registration's rotation) known at the last frame, turned by the compass's
+    turn since (`compass_turn`): at a survey's turn, 1 s apart, the heading changes by up to 90°."""
+    return None if heading_deg is None else (heading_deg + compass_turn(compass_before, compass_now)) % 360.0
+
+
 def _world_px(zoom: int, tile_size: int) -> float:
     return float(tile_size) * 2.0**zoom
 

@@ -70,19 +70,22 @@ class MappingConfig:
 
 @dataclass
 class MappingResult:
-    """The dictionary and what went into it, for summaries, plots and evaluation."""
+    """The dictionary and what went into it, for summaries, plots and evaluation. `seconds`: each
+    stage's own time (detection runs beside georeferencing, so they overlap); `wall_s`: the whole
+    mapping's, None where its stages ran apart (one flight of a distributed kr-map: their sum then)."""
 
     dictionary: IdentityDictionary
     georefs: list[FrameGeoref]
     detections: list[GroundDetection]
     identities: list[GroundIdentity]
     seconds: dict[str, float]
+    wall_s: float | None = None
 
     def summary(self) -> dict:
         frames = len(self.georefs)
         registered = sum(g.ok for g in self.georefs)
         n = len(self.identities)
-        total = sum(self.seconds.values())
+        total = sum(self.seconds.values()) if self.wall_s is None else self.wall_s
         reasons: dict[str, int] = {}
         for g in self.georefs:
             if not g.ok:
@@ -184,6 +187,7 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
     file name and pixels); `encoder` an already fitted Omni-Modeler (another dictionary's, so
     that two dictionaries can be merged) or None to fit one on this flight's crops.
     """
+    began = time.perf_counter()
     with per_frame_threads():   # see threads.py; fitting, below, keeps the process's threads
         georefs, found, seconds = ground_detections(flight, georeferencer, detections, config, progress)
     start = time.perf_counter()
@@ -205,7 +209,7 @@ def map_flight(flight: Flight, georeferencer: Georeferencer, detections: Detecti
 
     dictionary = flight_dictionary(flight, georeferencer, detections, config, encoder, found, identities, georefs,
                                    vectors)
-    return MappingResult(dictionary, georefs, found, identities, seconds)
+    return MappingResult(dictionary, georefs, found, identities, seconds, time.perf_counter() - began)
 
 
 def flight_identities(flight: Flight, georefs: Sequence[FrameGeoref], found: list[GroundDetection],

@@ -29,7 +29,7 @@ import numpy as np
 from .camera import Intrinsics, apply_homography, pose_from_ground_homography
 from .errors import InputError
 from .fitting import Expected, HomographyFitter, Registration, better, frame_center, frame_to_map_points
-from .geo import ReferenceMap, angle_between_deg
+from .geo import ReferenceMap, angle_between_deg, turned
 from .mapindex import MapIndex, MapWindow, index_engines
 from .matchers import MATCHERS, PAIR_MATCHERS, Features, Matcher, PairMatcher, make_matcher, turn_image
 from .robust import METHODS
@@ -480,15 +480,20 @@ class Tracker:
     the first. A frame lost there is re-acquired step by step (VNS: tracking, then a wider
     search, then the whole map): in windows grown by each of `reacquire_factors`, then by a
     cold start when `recover_cold` is set and the registrar can cold-start at all. Only a
-    registration that passed the quality gate becomes the next frame's prior."""
+    registration that passed the quality gate becomes the next frame's prior; at a turn its
+    rotation is turned by the compass's change since (`geo.turned`), so an engine that describes
+    a tracked frame at one quarter turn only picks the right one."""
 
     def __init__(self, registrar: Registrar) -> None:
         self.registrar = registrar
         self.prior: Registration | None = None
+        self.compass: float | None = None   # the heading logged with the frame `prior` was made from
 
     def __call__(self, frame: np.ndarray, frame_gsd_m: float | None = None,
                  hint: tuple[float, float] | None = None, heading_deg: float | None = None) -> Registration:
         cfg, near = self.registrar.config, self.prior if self.prior is not None else hint
+        if isinstance(near, Registration):
+            near = replace(near, rotation_deg=turned(near.rotation_deg, self.compass, heading_deg))
         reg = self.registrar.register(frame, near, frame_gsd_m, heading_deg=heading_deg)
         seconds = reg.seconds
         if near is not None:
@@ -503,7 +508,7 @@ class Tracker:
                 reg = retry if retry.ok else reg
         reg = replace(reg, seconds=seconds)
         if reg.ok:
-            self.prior = reg
+            self.prior, self.compass = reg, heading_deg
         return reg
 
 

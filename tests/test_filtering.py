@@ -270,3 +270,31 @@ def test_a_far_fix_while_still_coasting_is_gated_out():
     state = f.step(11.5, Measurement(*(truth(11.5) + [500.0, 300.0]), 2.0))  # 2.5 s since the last lock (t = 9)
     assert not state.accepted and state.status == "coast"
     assert state.innovation_m == pytest.approx(math.hypot(500.0, 300.0), abs=2.0)
+
+
+def survey_turn() -> tuple[TrackFilter, list[tuple[float, np.ndarray, float]]]:
+    """A locked track flying north at 12 m/s, 1 frame/s, and the frames of a right turn to the east
+    (time, true position, the compass's turn since the frame before)."""
+    f = TrackFilter()
+    for k in range(8):
+        f.step(float(k), Measurement(0.0, 12.0 * k, 0.4))
+    return f, [(8.0, np.array([8.5, 90.0]), 90.0), (9.0, np.array([20.5, 90.0]), 0.0),
+               (10.0, np.array([32.5, 90.0]), 0.0)]
+
+
+def test_a_turn_the_compass_reports_widens_the_prediction_so_its_fixes_pass_the_gate():
+    f, frames = survey_turn()
+    states = [f.step(t, Measurement(*p, 0.4), turn_deg=turn) for t, p, turn in frames]
+    assert all(s.accepted for s in states)
+    assert np.allclose([states[-1].e, states[-1].n], frames[-1][1], atol=1.5)
+    # not told, the constant-velocity prediction lands 10 m, then 27 m off: both fixes fail the gate
+    f, frames = survey_turn()
+    assert [f.step(t, Measurement(*p, 0.4)).accepted for t, p, _ in frames[:2]] == [False, False]
+
+
+def test_the_turns_widening_follows_the_speed_before_it():
+    f, _ = survey_turn()
+    straight, turning = f.predict(8.0), f.predict(8.0, turn_deg=90.0)
+    assert np.sqrt(straight[1][0, 0]) < 2.0
+    assert np.sqrt(turning[1][0, 0]) == pytest.approx(12.0 * math.sqrt(2.0), rel=0.1)   # |v| · 2 sin(45°)
+    assert np.allclose(straight[0], turning[0])                                          # the mean is not turned

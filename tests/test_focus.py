@@ -12,7 +12,7 @@ from keyregion.localization import Fix, FocusConfig, LocateConfig, Prior, predic
 from keyregion.localization.focus import (DescriptorMemory, detection_window, frame_shift, image_points,
                                           slice_grid)
 from keyregion.localization.localizers import KeyRegionLocalizer
-from keyregion.localization.loop import _locate, turned
+from keyregion.localization.loop import _locate
 from tests.test_detection_sahi import RedBlobModel
 
 CAMERA = Intrinsics.from_fov(1280, 720, 70.0)
@@ -162,13 +162,6 @@ def test_a_window_without_a_fix_is_followed_by_the_whole_frame():
                            TelemetryRow(0, 0.0, alt_m=90.0), Prior((0.0, 0.0), 1.0, 0.0))
     assert fix.ok and detections.windows == [(0, 0, 512, 512), None] and localizer.seen == [1, 2] and len(dets) == 2
     assert seconds["encode"] == pytest.approx(0.5)      # both passes are counted
-
-
-def test_the_compass_turns_the_heading_by_a_turn_and_not_by_its_noise():
-    assert turned(100.0, 350.0, 20.0) == pytest.approx(130.0)      # through north: +30°
-    assert turned(10.0, 90.0, 0.0) == pytest.approx(280.0)
-    assert turned(100.0, 160.0, 163.0) == 100.0                     # 3°: the compass's noise, not a turn
-    assert turned(None, 160.0, 250.0) is None and turned(100.0, None, 250.0) == 100.0
 
 
 def test_memory_recalls_the_cars_of_a_frame_whose_heading_is_a_few_degrees_off_the_fix():

@@ -15,6 +15,7 @@ from keyregion.geo import (
     mercator_latlon,
     mercator_pixel,
     meters_per_pixel,
+    turned,
     write_geotiff,
 )
 
@@ -244,3 +245,10 @@ def test_missing_map_file_raises_map_error(tmp_path):
 
 def test_map_error_is_a_value_error():
     assert issubclass(MapError, ValueError)
+
+
+def test_the_compass_turns_the_heading_by_a_turn_and_not_by_its_noise():
+    assert turned(100.0, 350.0, 20.0) == pytest.approx(130.0)      # through north: +30°
+    assert turned(10.0, 90.0, 0.0) == pytest.approx(280.0)
+    assert turned(100.0, 160.0, 163.0) == 100.0                     # 3°: the compass's noise, not a turn
+    assert turned(None, 160.0, 250.0) is None and turned(100.0, None, 250.0) == 100.0

@@ -153,6 +153,28 @@ def test_a_failed_registration_never_becomes_the_next_prior(world):
     assert first.ok and not tracker(blank, 0.9 * MAP_GSD).ok and tracker.prior is first
 
 
+class _Turning:
+    """A registrar that registers every frame 5° off the compass and records each prior's rotation."""
+
+    needs_prior = False
+
+    def __init__(self) -> None:
+        self.config, self.rotations = RegistrarConfig(), []
+
+    def register(self, frame, prior=None, frame_gsd_m=None, *, heading_deg=None, margin_px=None):
+        self.rotations.append(prior.rotation_deg if isinstance(prior, Registration) else None)
+        return Registration(True, homography=np.eye(3), rotation_deg=(heading_deg + 5.0) % 360.0, frame_size=(64, 48))
+
+
+def test_a_tracked_frame_is_searched_at_the_last_rotation_turned_as_the_compass_turned():
+    spy = _Turning()
+    tracker = Tracker(spy)
+    for heading in (100.0, 103.0, 160.0, 250.0):
+        tracker(np.zeros((48, 64, 3), np.uint8), 1.0, None, heading)
+    # 3°: the compass's noise, the last rotation kept; 57° and 90°: turns, the last rotation turned by them
+    assert spy.rotations == [None, 105.0, pytest.approx(165.0), pytest.approx(255.0)]
+
+
 def test_a_cold_start_tries_nearby_scales_and_keeps_the_one_with_most_inliers(world):
     """The frame is at 1.2 map px per px; the barometer says 15 % more. Its scale x0.8 is nearer the truth
     and matches more; the footprint is still gated against the barometer's scale."""

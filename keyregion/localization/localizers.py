@@ -281,7 +281,7 @@ class KeypointLocalizer:
         gsd = row.alt_m / self.camera.fx if row.alt_m and row.alt_m > 0 else None
         hint = None if prior is None else \
             tuple(map(float, self.ref_map.latlon_to_pixel(*self.frame.to_latlon(*prior.en))))
-        tracked_from = self.tracker.prior
+        tracked_from = self.tracker.prior, self.tracker.compass
         reg = self.tracker(image, gsd, hint, row.heading_deg)
         clock.lap("register")
         if not reg.ok:
@@ -289,7 +289,7 @@ class KeypointLocalizer:
         cam = camera_position(reg, self.camera, self.ref_map)
         reason = pose_problem(cam, self.tracker.registrar.config, row.roll_deg, row.pitch_deg)
         if reason:
-            self.tracker.prior = tracked_from   # a refused frame never becomes the next frame's prior
+            self.tracker.prior, self.tracker.compass = tracked_from   # a refused frame is never the next one's prior
             return Fix(False, reason, matches=reg.matches, inliers=reg.inliers)
         e, n = self.frame.to_enu(*self.ref_map.pixel_to_latlon(cam.u, cam.v))
         residual = reg.reprojection_rmse_px * self.ref_map.gsd_m

@@ -19,6 +19,7 @@ from ..detection.sliced import Detection
 from ..errors import InputError
 from ..filtering import FilterConfig, Measurement, TrackFilter
 from ..flight import Flight, TelemetryRow, frame_name
+from ..geo import compass_turn
 from ..progress import bar as progress_bar
 from ..registration import COLD_START_HELP
 from ..threads import per_frame_threads
@@ -83,12 +84,14 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
             start = time.perf_counter()
             displacement = odometry.measure(image, row) if odometry is not None else None
             odometry_s = time.perf_counter() - start
+            # at a turn a prior that kept the old heading put every car of the frame metres from where it is,
+            # and the constant-velocity prediction itself lands metres off
+            turn, compass = compass_turn(compass, row.heading_deg), row.heading_deg
             if odometry is not None and odometry.heading_deg is not None:
                 heading = odometry.heading_deg   # this frame's, turned on from the last one's
-            else:
-                heading = turned(heading, compass, row.heading_deg)
-            compass = row.heading_deg
-            near = track.predict(row.time_s) if status in ("lock", "coast") else None
+            elif heading is not None:
+                heading = (heading + turn) % 360.0
+            near = track.predict(row.time_s, turn) if status in ("lock", "coast") else None
             if near is not None:
                 prior = Prior(tuple(near[0]), math.sqrt(np.trace(near[1]) / 2), heading)
             else:
@@ -98,7 +101,7 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
                 seconds["odometry"] = odometry_s
             start = time.perf_counter()
             measurement = Measurement(fix.e, fix.n, fix.sigma_m, fix.heading_deg, fix.trusted) if fix.ok else None
-            state = track.step(row.time_s, measurement, displacement)
+            state = track.step(row.time_s, measurement, displacement, turn)
             seconds["filter"] = time.perf_counter() - start
             if odometry is not None and state.accepted and math.isfinite(fix.heading_deg):
                 odometry.anchor(fix.heading_deg)
@@ -109,23 +112,6 @@ def _frames(frames: Iterable[tuple[TelemetryRow, np.ndarray]], localizer: Locali
             locked += status == "lock"
             bar.set_postfix(locked=locked)
             yield FrameResult(fix, point, seconds, tuple(dets), image)
-
-
-COMPASS_TURN_DEG = 10.0
-"""A compass change worth believing between two frames: its noise is a few degrees a reading
-(the simulator's 2°), so a smaller change is mostly noise, while a survey turns by 30–90°."""
-
-
-def turned(heading_deg: float | None, compass_before: float | None, compass_now: float | None) -> float | None:
-    """The last frame's heading, turned by as much as the compass turned since where that is a
-    turn (`COMPASS_TURN_DEG`): at a survey's turn, 1 s apart, the heading changes by up to 90°,
-    and a prior that kept the old one put every car of the frame metres from where it is. The
-    compass's bias (declination, the airframe's own field) is in both readings and cancels; its
-    absolute value is never used."""
-    if heading_deg is None or compass_before is None or compass_now is None:
-        return heading_deg
-    change = (compass_now - compass_before + 180.0) % 360.0 - 180.0
-    return (heading_deg + change) % 360.0 if abs(change) >= COMPASS_TURN_DEG else heading_deg
 
 
 def _sources(localizer: Localizer, fix: Fix, state) -> str:
