@@ -41,19 +41,8 @@ def test_among_windows_of_one_cost_the_one_holding_the_last_frames_cars_wins():
     identities = np.vstack([left, right])
     assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24) == (0, 0, 512, 512)
     assert detection_window(identities, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (768, 0, 1280, 512)
-
-
-def test_a_dearer_window_is_taken_only_when_the_cars_it_keeps_save_more_encoding_than_its_slices_cost():
-    rng = np.random.default_rng(2)
-    left, right = rng.uniform([40, 40], [470, 470], (26, 2)), rng.uniform([810, 40], [1240, 470], (22, 2))
-    # only the left slice holds identities; the last frame's cars lie in the right one
-    # ten kept cars save ten encodings, two more slices cost three: the whole top row
-    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (0, 0, 1280, 512)
-    # two kept cars do not pay for two more slices
-    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:2]) == (0, 0, 512, 512)
-    # nor anything when slices are dear
-    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10], slice_encodes=8.0) == \
-        (0, 0, 512, 512)
+    # never a dearer window for them
+    assert detection_window(left, 1280, 720, 512, 0.2, 20, 24, kept_uv=right[:10]) == (0, 0, 512, 512)
 
 
 def test_no_window_when_only_the_whole_frame_holds_enough_cars():

@@ -4,8 +4,7 @@ A locked filter predicts the camera's ground position and heading; with the baro
 IMU that predicts where each dictionary identity appears in the frame. Two savings follow:
 
 - `detection_window`: the detector runs only on the block of SAHI slices that holds enough
-  predicted identities (`FocusConfig.min_identities`) instead of the whole frame, the block that
-  costs least in slices to detect and cars to encode anew;
+  predicted identities (`FocusConfig.min_identities`) instead of the whole frame;
 - `DescriptorMemory`: a car seen in the previous frame, whose predicted ground point falls on
   that frame's ground point of the same box, keeps its descriptor; only cars new in view are
   encoded. A few of the reused ones are encoded again every frame and must still look the same
@@ -38,10 +37,7 @@ class FocusConfig:
     is within `reuse_gate_m` of theirs there and no other car's within `reuse_clear_m`
     (parked cars stand ~2.5 m apart); `verify` reused cars are encoded again and must keep a
     mean cosine of `min_cosine` with their kept descriptors (the same car in consecutive frames:
-    mostly 0.9 and more, rarely below 0.8; another car: median 0.3, 1 in 100 over 0.85).
-    `slice_encodes`: what detecting in one more slice costs, in cars encoded (CarNet ~14 ms a
-    512-px slice, VGG-11 int8 ~9 ms a car on the 2-core benchmark machine); a fixed ratio, not
-    timed as the flight runs, so the same flight always gets the same windows."""
+    mostly 0.9 and more, rarely below 0.8; another car: median 0.3, 1 in 100 over 0.85)."""
 
     window: bool = True
     min_identities: int = 20
@@ -53,12 +49,10 @@ class FocusConfig:
     reuse_max_sigma_m: float = 2.5
     verify: int = 2
     min_cosine: float = 0.8
-    slice_encodes: float = 1.5
 
     def __post_init__(self) -> None:
-        if self.min_identities < 1 or self.margin_px < 0 or self.verify < 0 or self.slice_encodes < 0:
-            raise InputError("focus: min_identities must be at least 1, margin_px, verify and slice_encodes "
-                             "not negative")
+        if self.min_identities < 1 or self.margin_px < 0 or self.verify < 0:
+            raise InputError("focus: min_identities must be at least 1, margin_px and verify not negative")
 
 
 def image_points(camera: Intrinsics, en: np.ndarray, row: TelemetryRow, camera_en: tuple[float, float],
@@ -85,15 +79,12 @@ def slice_grid(width: int, height: int, slice_size: int, overlap: float) -> tupl
 
 
 def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, overlap: float,
-                     min_identities: int, margin_px: float, kept_uv: np.ndarray | None = None,
-                     queries: int = 16, slice_encodes: float = 1.5) -> Window | None:
+                     min_identities: int, margin_px: float, kept_uv: np.ndarray | None = None) -> Window | None:
     """The cheapest block of whole SAHI slices (x0, y0, x1, y1) holding `min_identities` of the
     predicted pixels `uv` at least `margin_px` inside it; None: only the whole frame does.
-    A block costs its slices (each `slice_encodes` cars' encoding) and the cars of its `queries`
-    that `kept_uv` (the last frame's described cars, whose descriptors are kept if they are
-    detected again) cannot supply; among equals, the one holding most identities, then the most
-    central. A window that jumped to another part of the frame each time would encode every car
-    anew: at 1 frame/s that was half the encoding."""
+    Cost is the block's slice count; among equals, the one holding most of `kept_uv` (the last
+    frame's described cars, whose descriptors are kept only if they are detected again), then
+    most identities, then the most central."""
     kept_uv = np.empty((0, 2)) if kept_uv is None else kept_uv
     xs, ys = slice_grid(width, height, slice_size, overlap)
     best: tuple[tuple[float, ...], Window] | None = None
@@ -108,9 +99,8 @@ def detection_window(uv: np.ndarray, width: int, height: int, slice_size: int, o
                     inside = _inside(uv, box, margin_px, width, height)
                     if inside < min_identities:
                         continue
-                    fresh = max(0, queries - _inside(kept_uv, box, margin_px, width, height))
                     off_centre = math.hypot((box[0] + box[2] - width) / 2, (box[1] + box[3] - height) / 2)
-                    key = (slices * slice_encodes + fresh, -inside, off_centre)
+                    key = (slices, -_inside(kept_uv, box, margin_px, width, height), -inside, off_centre)
                     if best is None or key < best[0]:
                         best = (key, box)
     return None if best is None else best[1]

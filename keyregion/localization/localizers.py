@@ -125,7 +125,7 @@ class KeyRegionLocalizer:
             return None
         uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)]
         return detection_window(uv, cam.width, cam.height, slicing.slice_size, slicing.overlap,
-                                cfg.min_identities, cfg.margin_px, kept_uv, self.config.max_queries, cfg.slice_encodes)
+                                cfg.min_identities, cfg.margin_px, kept_uv)
 
     def locate(self, image: np.ndarray, detections: Sequence[Detection], row: TelemetryRow,
                prior: Prior | None = None, times: dict[str, float] | None = None) -> Fix:
