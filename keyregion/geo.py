@@ -121,9 +121,14 @@ def bearing_deg(lat1: Arr, lon1: Arr, lat2: Arr, lon2: Arr) -> FloatOrArray:
     return float(az) if scalar else az
 
 
+def turn_deg(from_deg: float, to_deg: float) -> float:
+    """The shorter turn from one heading or rotation to another, in degrees (-180..180, clockwise +)."""
+    return (to_deg - from_deg + 180.0) % 360.0 - 180.0
+
+
 def angle_between_deg(a_deg: float, b_deg: float) -> float:
     """How far apart two headings or rotations are, in degrees (0..180)."""
-    return abs((a_deg - b_deg + 180.0) % 360.0 - 180.0)
+    return abs(turn_deg(b_deg, a_deg))
 
 
 COMPASS_TURN_DEG = 10.0
@@ -137,7 +142,7 @@ def compass_turn(compass_before: float | None, compass_now: float | None) -> flo
     is in both readings and cancels; its absolute value is not used."""
     if compass_before is None or compass_now is None:
         return 0.0
-    change = (compass_now - compass_before + 180.0) % 360.0 - 180.0
+    change = turn_deg(compass_before, compass_now)
     return change if abs(change) >= COMPASS_TURN_DEG else 0.0
 
 

@@ -39,6 +39,7 @@ from .camera import Intrinsics
 from .errors import InputError
 from .fileio import read_json
 from .flight import TelemetryRow, decoder_messages
+from .geo import turn_deg
 from .interrupts import Interrupted, handled_by
 from .mavlink import connect as mavlink_connect, parse_url
 
@@ -226,7 +227,7 @@ def unwrap_deg(previous: float | None, angle_deg: float) -> float:
     crosses north interpolates the short way round (359° → 1° passes 0°, not 180°)."""
     if previous is None:
         return angle_deg % 360.0
-    return previous + (angle_deg - previous + 180.0) % 360.0 - 180.0
+    return previous + turn_deg(previous, angle_deg)
 
 
 def interpolate(samples: Sequence[tuple[float, tuple[float, ...]]], t: float,
