@@ -314,15 +314,18 @@ def reid_section(work: Path) -> list[str]:
             notes.append(crossline_summary(name, crosslines[name]))
         except NoGroundTruth as e:
             notes.append(f"`{name}`: no cross-line truth, so no column: {e}.")
+    names = [*BACKBONES, f"{DEFAULT_BACKBONE}@128x64"]
     start = time.perf_counter()
-    table = backbone_table(list(BACKBONES), columbus if columbus.is_dir() else None, setup, crosslines, max_cars=300)
+    table = backbone_table(names, columbus if columbus.is_dir() else None, setup, crosslines, max_cars=300)
     seconds = time.perf_counter() - start
     return ["## Re-identification: the Omni-Modeler against baselines", "",
-            f"`python -m keyregion.bench.reid --backbones {','.join(BACKBONES)} --paper SETUP --max-cars 300 "
+            f"`python -m keyregion.bench.reid --backbones {','.join(names)} --paper SETUP --max-cars 300 "
             "--columbus uas-columbus --crossline ilkeston --crossline brighton-beach` "
             f"({seconds / 60:.0f} min on this machine). Top-1 re-identification with the Omni-Modeler's defaults "
-            "(32 letters, 256 words, soft histograms + HSV block, crops at 0.05 m/px, long axis horizontal, "
-            "brighter half left) on each backbone, fitted on each protocol's own crops without labels; the last "
+            "(32 letters, 256 words, soft histograms + HSV block, crops of 6.4 × 3.2 m of ground, long axis horizontal, "
+            "brighter half left) on each backbone, fitted on each protocol's own crops without labels; the crops are "
+            "96 × 48 px (0.067 m/px) for vgg11, 128 × 64 (0.05 m/px) for the others, and `vgg11@128x64` is vgg11 at "
+            "the crop it had before #15 (0.05 m/px: 1.8 × the MACs). The last "
             f"row is the HSV colour histogram alone. Shipped default: `{DEFAULT_BACKBONE}`; another backbone becomes "
             "the default only if it is clearly better on the real data and not worse on the simulator (see the "
             "paired counts below).", "",

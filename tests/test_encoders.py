@@ -13,6 +13,7 @@ from sklearn.base import clone
 from keyregion.dictionary import MATRICES, encoder_matrix
 from keyregion.encoders import BACKBONES, Crop, OmniModeler, load_backbone, load_vgg11, prepare_crop, random_vgg11
 from keyregion.encoders.backbones import backbone_class
+from keyregion.encoders.crops import FOOTPRINT_M
 from keyregion.encoders.vgg import TAPS
 from keyregion.errors import InputError
 
@@ -261,6 +262,24 @@ def test_an_unknown_backbone_is_refused_with_the_choices(fitted):
     state["params"]["backbone"] = state["backbone"]["name"] = "resnet50"
     with pytest.raises(InputError, match="unknown backbone 'resnet50'"):
         OmniModeler.from_state(state)
+
+
+@pytest.mark.parametrize("name", list(BACKBONES))
+def test_the_default_crop_is_the_backbones_own_over_the_same_ground_and_is_stored_as_numbers(name):
+    model = OmniModeler(backbone=name)
+    width, height = model.crop_px
+    backbone_class(name).check_size(width, height)
+    assert (width * model.crop_gsd_m, height * model.crop_gsd_m) == pytest.approx(FOOTPRINT_M)
+    stored = model._stored_params()
+    assert (stored["crop_size"], stored["target_gsd_m"]) == ([width, height], model.crop_gsd_m)
+
+
+def test_a_state_without_a_crop_size_is_read_as_the_crop_it_was_made_with(fitted):
+    """Before each backbone had its own crop, every encoder cut 128 × 64 at 0.05 m/px."""
+    state = json.loads(json.dumps(fitted[0].get_state()))
+    del state["params"]["crop_size"], state["params"]["target_gsd_m"]
+    model = OmniModeler.from_state(state)
+    assert (model.crop_px, model.crop_gsd_m) == ((128, 64), 0.05)
 
 
 def test_layers_and_crop_size_are_checked_against_the_backbone(fitted):

@@ -414,9 +414,20 @@ def paper_table(root: str | Path, encoders=None, per_car: int = 2, max_cars: int
     return rows
 
 
+def backbone_params(name: str) -> dict:
+    """`vgg11`, or `vgg11@128x64`: a backbone at a crop size (width x height px, over the same ground) not its own."""
+    backbone, _, size = name.partition("@")
+    if not size:
+        return {"backbone": backbone}
+    width, _, height = size.partition("x")
+    if not (width.isdigit() and height.isdigit()):
+        raise ValueError(f"{name!r}: write a crop size as BACKBONE@WIDTHxHEIGHT, e.g. vgg11@128x64")
+    return {"backbone": backbone, "crop_size": (int(width), int(height))}
+
+
 def backbone_rows(names: Sequence[str]) -> list[tuple[str, Callable[[], object]]]:
     """(label, encoder factory) per backbone (the Omni-Modeler with its defaults otherwise), then the colour baseline."""
-    return [*((n, lambda n=n: OmniEncoder(f"Omni-Modeler, {n}", backbone=n)) for n in names),
+    return [*((n, lambda n=n: OmniEncoder(f"Omni-Modeler, {n}", **backbone_params(n))) for n in names),
             ("none (HSV colour histogram)", ColourEncoder)]
 
 
@@ -581,8 +592,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--crossline", type=Path, action="append", default=[],
                    help="a photo survey with EXIF/XMP telemetry (ilkeston, brighton-beach); repeatable")
     p.add_argument("--backbones", default=None,
-                   help=f"comma-separated: one table of top-1 per backbone ({', '.join(BACKBONES)}) instead of "
-                        "the encoder variants")
+                   help=f"comma-separated: one table of top-1 per backbone ({', '.join(BACKBONES)}; "
+                        "vgg11@128x64 for another crop size) instead of the encoder variants")
     p.add_argument("--work", type=Path, default=None, help="where imported flights and detections are kept")
     p.add_argument("--per-car", type=int, default=2, help="gallery views per car from the mapping flight")
     p.add_argument("--max-cars", type=int, default=None, help="a seeded random subset of N mapped cars (quick runs)")

@@ -36,6 +36,7 @@ from torch import nn
 
 from ..errors import InputError
 from ..fileio import file_sha256
+from .crops import DEFAULT_SIZE
 from .runtime import OnnxTaps, calibrate, onnx_taps, precision, ranges_digest, runtime
 from .vgg import TAPS as VGG_TAPS
 from .vgg import VGG11, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
@@ -65,6 +66,7 @@ class Backbone(ABC):
     TAPS: ClassVar[dict[str, Tap]]
     DEFAULT_LAYERS: ClassVar[tuple[str, ...]]
     SIZE_MULTIPLE: ClassVar[int] = 1   # crop sides must be multiples of this
+    CROP_SIZE: ClassVar[tuple[int, int]] = DEFAULT_SIZE  # the Omni-Modeler's default crop (width, height) in px
 
     backbone_id: str                   # where the weights came from (a file's hash, a seed)
     config: dict                       # plain JSON that rebuilds it with `load_backbone(name, ...)`
@@ -132,6 +134,9 @@ class VGG11Backbone(Backbone):
                                                 ("conv3", 256, 4), ("conv4_1", 512, 8), ("conv4", 512, 8),
                                                 ("conv5_1", 512, 16), ("conv5", 512, 16)]}
     DEFAULT_LAYERS = ("conv3", "conv4", "conv5")
+    # 0.067 m/px, a 200 ft frame's own (300 ft: 0.10): 44 % fewer MACs than 128 × 64 at 0.05 m/px, which
+    # up-sampled every frame (key-region 7.6 → 10.2 frames/s at 300 ft; re-identification: docs/BENCHMARKS.md)
+    CROP_SIZE = (96, 48)
 
     def __init__(self, vgg: VGG11, config: dict) -> None:
         assert set(self.TAPS) == set(VGG_TAPS)

@@ -19,7 +19,8 @@ import numpy as np
 
 from ..errors import InputError
 
-DEFAULT_SIZE = (128, 64)  # width × height in pixels: 6.4 m × 3.2 m at 0.05 m/px
+FOOTPRINT_M = (6.4, 3.2)  # width × height of ground a crop covers: a car (≤ 5 × 2 m) and a margin for a box off centre
+DEFAULT_SIZE = (128, 64)  # width × height in pixels: the footprint at 0.05 m/px
 
 
 @dataclass(frozen=True)

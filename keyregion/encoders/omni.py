@@ -33,12 +33,14 @@ from ..dictionary import MATRICES, check_encoder_params, encoder_block, encoder_
 from ..errors import InputError
 from ..formats import ENCODER_FORMAT, ENCODER_VERSION, ENCODER_VERSIONS, ENCODER_VERSIONS_TEXT
 from .colour import BINS, centre_histogram
-from .crops import DEFAULT_SIZE, Crop, prepare_crop
+from .crops import DEFAULT_SIZE, FOOTPRINT_M, Crop, prepare_crop
 from .backbones import DEFAULT_BACKBONE, Backbone, backbone_class, load_backbone
 from .runtime import CALIBRATION_CROPS
 
 ICA_MAX_ITER = 100  # FastICA may stop unconverged here: 50 and 200 iterations re-identified alike
 SOFTNESS = 0.1      # soft assignment temperature, as a share of the mean squared distance to the nearest word
+# a state without a crop size predates each backbone having its own: every one then cut 128 × 64 at 0.05 m/px
+LEGACY_CROP = {"crop_size": list(DEFAULT_SIZE), "target_gsd_m": 0.05}
 
 
 @dataclass(frozen=True)
@@ -65,15 +67,17 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     """Scikit-learn estimator: `fit(crops)` on unannotated crops, `transform` → N×D sentences.
 
     Crops are `Crop` records (from `prepare`, i.e. `prepare_crop` with this estimator's
-    `crop_size`, `target_gsd_m` and `half_turn`) or plain RGB uint8 arrays of one car each,
+    `crop_px`, `crop_gsd_m` and `half_turn`) or plain RGB uint8 arrays of one car each,
     which are canonicalised here. Sentences are float32 and L2-normalised, so a dot product
     is their cosine similarity. Defaults are the best of the re-identification benchmark on
     the simulator (`keyregion/bench/reid.py`); `colour_weight` scales a block of the car body's HSV
-    histogram against the unit-norm word histograms of the layers.
+    histogram against the unit-norm word histograms of the layers. `crop_size` None is the backbone's
+    own (`Backbone.CROP_SIZE`), `target_gsd_m` None whatever puts `crops.FOOTPRINT_M` of ground in it;
+    a dictionary stores both as numbers, so a later default never changes what it means.
     """
 
     def __init__(self, layers: Sequence[str] | None = None, n_letters: int = 32, n_words: int = 256,
-                 assignment: str = "soft", crop_size: tuple[int, int] = DEFAULT_SIZE, target_gsd_m: float = 0.05,
+                 assignment: str = "soft", crop_size: tuple[int, int] | None = None, target_gsd_m: float | None = None,
                  canonicalize: bool = True, half_turn: str = "brighter-left", colour_weight: float = 2.0,
                  max_samples: int = 10000, max_fit_crops: int = 1000, backbone: str = DEFAULT_BACKBONE,
                  backbone_weights: str | None = None, backbone_seed: int = 0, batch_size: int = 32,
@@ -100,17 +104,28 @@ class OmniModeler(TransformerMixin, BaseEstimator):
         """The layers tapped: `layers`, or the backbone's default ones."""
         return tuple(self.layers) if self.layers else backbone_class(self.backbone).DEFAULT_LAYERS
 
+    @property
+    def crop_px(self) -> tuple[int, int]:
+        """The crops' width and height: `crop_size`, or the backbone's default."""
+        return tuple(self.crop_size) if self.crop_size else backbone_class(self.backbone).CROP_SIZE
+
+    @property
+    def crop_gsd_m(self) -> float:
+        """The crops' ground metres per pixel: `target_gsd_m`, or the footprint's width over `crop_px`'s."""
+        return self.target_gsd_m or FOOTPRINT_M[0] / self.crop_px[0]
+
     def _check(self) -> None:
         """The parameters against the dictionary schema's (one rule set for files and code), then the backbone's own."""
         check_encoder_params(self._stored_params(), "OmniModeler")
         kind = backbone_class(self.backbone)
         kind.check_layers(self.tapped)
-        kind.check_size(*self.crop_size)
+        kind.check_size(*self.crop_px)
 
     def _stored_params(self) -> dict:
-        """The parameters as a dictionary stores them: lists for tuples, no weights path (it is this machine's)."""
-        return {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in self.get_params().items()
-                if k != "backbone_weights"}
+        """The parameters as a dictionary stores them: lists for tuples, the crop's size and resolution as
+        numbers, no weights path (it is this machine's)."""
+        params = {**self.get_params(), "crop_size": self.crop_px, "target_gsd_m": self.crop_gsd_m}
+        return {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in params.items() if k != "backbone_weights"}
 
     @property
     def network(self) -> Backbone:
@@ -122,7 +137,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     def ready(self) -> "OmniModeler":
         """The backbone's runtime for these crops loaded and run once now, not at the first crop: an
         ONNX Runtime session takes ~1 s to build, which a live flight's first frame should not wait for."""
-        width, height = self.crop_size
+        width, height = self.crop_px
         self.network.tap(np.zeros((1, height, width, 3), np.uint8), self.tapped, getattr(self, "activation_ranges_", None))
         return self
 
@@ -131,13 +146,13 @@ class OmniModeler(TransformerMixin, BaseEstimator):
     def prepare(self, image: np.ndarray, bbox_xyxy: tuple[float, float, float, float] | None = None,
                 gsd_m: float | None = None) -> Crop:
         """A canonical crop of one box of a frame, as this encoder expects it."""
-        return prepare_crop(image, bbox_xyxy, gsd_m, self.target_gsd_m, self.crop_size, self.canonicalize,
+        return prepare_crop(image, bbox_xyxy, gsd_m, self.crop_gsd_m, self.crop_px, self.canonicalize,
                             brighter_left=self.half_turn == "brighter-left")
 
     def _images(self, crops: Sequence[Crop | np.ndarray]) -> np.ndarray:
         if len(crops) == 0:
             raise InputError("no crops to encode")
-        width, height = self.crop_size
+        width, height = self.crop_px
         out = np.empty((len(crops), height, width, 3), np.uint8)
         for i, crop in enumerate(crops):
             image = crop.image if isinstance(crop, Crop) else self.prepare(crop).image
@@ -278,7 +293,7 @@ class OmniModeler(TransformerMixin, BaseEstimator):
             raise InputError(f"Omni-Modeler state version {state.get('version')} is not {ENCODER_VERSIONS_TEXT}")
         check_encoder_params(state.get("params"))
         expected = state["backbone"]
-        params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **state["params"]}
+        params = {"backbone": expected.get("name", DEFAULT_BACKBONE), **LEGACY_CROP, **state["params"]}
         if params["backbone"] != expected.get("name", params["backbone"]):
             raise InputError(f"Omni-Modeler state names backbone {params['backbone']!r} in its params and "
                              f"{expected.get('name')!r} in its backbone record")
