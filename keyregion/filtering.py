@@ -120,9 +120,12 @@ class Measurement:
 
     `sigma_m` is the 1-sigma error per horizontal axis (R = sigma_m^2 I); the caller derives it
     from the lock strength (inliers, residuals, match probabilities). A `trusted` fix (one so
-    well supported that it cannot be a wrong lock, e.g. many mutually consistent landmarks)
-    is never gated out: when it falls outside the gate it is the prediction that is wrong (a
-    sharp turn while coasting), and the track restarts on the fix.
+    well supported that it is unlikely to be a wrong lock, e.g. many mutually consistent landmarks)
+    is not gated out while the track coasts: outside the gate it is the prediction that is wrong
+    (a sharp turn while coasting), and the track restarts on the fix. Right after a lock, the
+    prediction from it is trusted over such a fix, which joins the rejected ones (re-acquisition):
+    rows of parked cars alike a row apart can make ten cars agree (a 5 frames/s video once locked
+    19 m off that way).
     """
 
     e: float
@@ -359,7 +362,7 @@ class TrackFilter:
                 accepted, innovation = self._gate(measurement, self._kf.x[:2], self._kf.P[:2, :2])
                 if accepted:
                     self._update(measurement)
-                elif measurement.trusted:
+                elif measurement.trusted and self._last_lock != self._time:
                     self._start(measurement)
                     accepted = True
                 else:

@@ -231,17 +231,28 @@ def _locked(seconds: int = 15, config: FilterConfig | None = None) -> TrackFilte
     return f
 
 
-def test_a_trusted_fix_outside_the_gate_restarts_the_track_on_it():
+def test_a_trusted_fix_outside_the_gate_restarts_a_coasting_track_on_it():
     f = _locked()
-    far = truth(15) + [100.0, -60.0]
-    assert not f.accepts(15.0, Measurement(*far, 1.5, trusted=True))  # the gate alone would refuse it
-    state = f.step(15.0, Measurement(*far, 1.5, heading_deg=200.0, trusted=True))
+    assert f.step(15.0, None).status == "coast"
+    far = truth(16) + [100.0, -60.0]
+    assert not f.accepts(16.0, Measurement(*far, 1.5, trusted=True))  # the gate alone would refuse it
+    state = f.step(16.0, Measurement(*far, 1.5, heading_deg=200.0, trusted=True))
     assert state.accepted and state.status == "lock"
     assert (state.e, state.n) == tuple(far)
     assert (state.ve, state.vn) == (0.0, 0.0) and state.sigma_m == pytest.approx(1.5)  # a new track
     assert state.heading_deg == 200.0
-    after = f.step(16.0, Measurement(*(far + [1.0, 0.5]), 1.5))  # and it follows the new track
+    after = f.step(17.0, Measurement(*(far + [1.0, 0.5]), 1.5))  # and it follows the new track
     assert after.accepted and after.status == "lock"
+
+
+def test_right_after_a_lock_a_trusted_fix_outside_the_gate_waits_for_the_next_frame():
+    """Ten cars of the next row over can agree on a fix a row off: the prediction one frame old wins."""
+    f = _locked()
+    wrong = truth(15) + [0.0, 19.0]
+    state = f.step(15.0, Measurement(*wrong, 1.0, trusted=True))
+    assert not state.accepted and state.status == "coast"
+    assert np.allclose([state.e, state.n], truth(15), atol=1.0)
+    assert f.step(16.0, Measurement(*truth(16), 1.0, trusted=True)).status == "lock"   # the track goes on
 
 
 def test_an_untrusted_fix_outside_the_gate_is_rejected_and_the_track_coasts():
