@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -186,6 +187,7 @@ def _detections(flight: Path, path: Path | None, spec: DetectorSpec):
 
 
 _encoders: dict[str, OmniModeler] = {}
+_encoders_lock = threading.Lock()   # an in-process cluster's workers are threads of one process
 
 
 Fitted = tuple[dict, float]   # an Omni-Modeler's state, and the seconds its fit took
@@ -196,10 +198,11 @@ def _encoder(token: str | None, fitted: Fitted | None, config: MappingConfig, we
     unfitted one of `config` (for crops, which need only its crop parameters)."""
     if fitted is None:
         return OmniModeler(**config.encoder)
-    if token not in _encoders:
-        _encoders.clear()   # one job's encoder at a time
-        _encoders[token] = OmniModeler.from_state(fitted[0], weights)
-    return _encoders[token]
+    with _encoders_lock:
+        if token not in _encoders:
+            _encoders.clear()   # one job's encoder at a time
+            _encoders[token] = OmniModeler.from_state(fitted[0], weights)
+        return _encoders[token]
 
 
 def _georeferencer(job: MappingJob, k: int, calibration: Calibration | None) -> Georeferencer:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import cv2
 import numpy as np
@@ -327,6 +328,34 @@ def test_an_onnx_export_of_other_weights_is_replaced(tmp_path, monkeypatch):
     export(other, ("conv2",), 32, 64, path)       # the file of seed 0 now holds seed 1's graph
     taps = onnx_taps(backbone, ("conv2",), 32, 64)
     assert taps.weights_sha256 == backbone.weights_sha256 != other.weights_sha256
+
+
+def test_threads_that_first_use_a_backbone_together_share_one_runtime(monkeypatch):
+    """Dask's in-process workers are threads: two exporting one cache file at once once fell back to torch."""
+    import threading
+
+    from keyregion.encoders import backbones
+
+    built, started = [], threading.Barrier(2)
+
+    def slow_build(*args, **kwargs):
+        built.append(threading.get_ident())
+        time.sleep(0.2)   # long enough for the other thread to arrive
+        return object()
+
+    monkeypatch.setattr(backbones, "onnx_taps", slow_build)
+    backbone, got = load_backbone("vgg11", seed=3), []
+
+    def first_use():
+        started.wait()
+        got.append(backbone._compiled(("conv2",), 32, 64, None))
+
+    workers = [threading.Thread(target=first_use) for _ in range(2)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert len(built) == 1 and got[0] is got[1]
 
 
 def _int8_sessions(model) -> list:

@@ -24,6 +24,7 @@ its graph exports (`runtime.py`), else in torch: the same maps either way.
 from __future__ import annotations
 
 import importlib.util
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,7 @@ from .vgg import TAPS as VGG_TAPS
 from .vgg import VGG11, load_strict, load_vgg11, random_vgg11, read_state, tensor_sha256
 
 DEFAULT_BACKBONE = "vgg11"
+_BUILDING = threading.Lock()   # one thread exports, quantizes and opens a runtime at a time (Dask's threads share backbones)
 
 
 @dataclass(frozen=True)
@@ -122,7 +124,9 @@ class Backbone(ABC):
         sessions = self.__dict__.setdefault("_sessions", {})
         key = (layers, height, width, runtime(), precision(), ranges_digest(ranges) if ranges else None)
         if key not in sessions:
-            sessions[key] = onnx_taps(self, layers, height, width, ranges if key[4] == "int8" else None)
+            with _BUILDING:   # a second thread waits for the first one's runtime, not a half-written cache file
+                if key not in sessions:
+                    sessions[key] = onnx_taps(self, layers, height, width, ranges if key[4] == "int8" else None)
         return sessions[key]
 
 
