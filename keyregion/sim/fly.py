@@ -312,7 +312,7 @@ def simulate_flight(world: World, config: FlightConfig, out: str | Path, overwri
         if changed:
             (tmp / "cars.json").write_text(json.dumps({"cars": world.cars_to_json(cars)}, indent=1) + "\n")
         write_metadata(tmp, intr, config.fps, "kr-sim", f"simulated {config.path} flight at {config.altitude_m:.1f} m",
-                       world=os.path.relpath(world.root, tmp) if world.root else None, simulation=asdict(config),
+                       world=os.path.relpath(world.root, os.path.abspath(out)) if world.root else None, simulation=asdict(config),
                        frame_gsd_m=round(frame_gsd, 4))
     return {"flight": str(out), "frames": len(poses), "path": config.path, "length_m": round(path.length_m, 1),
             "duration_s": round(float(times[-1]), 2), "altitude_m": round(config.altitude_m, 2),
