@@ -300,6 +300,8 @@ def reid_section(work: Path) -> list[str]:
     from keyregion.bench.reid import (CROSS_LINE_M, CROSS_LINE_MARGIN_M, NoGroundTruth, backbone_table,
                                       crossline_flight, crossline_summary, format_table)
     from keyregion.encoders import BACKBONES, DEFAULT_BACKBONE
+    from keyregion.encoders.backbones import backbone_class
+    from keyregion.encoders.crops import FOOTPRINT_M
 
     setup = paper_setup(work)
     data = default_data()
@@ -315,6 +317,8 @@ def reid_section(work: Path) -> list[str]:
         except NoGroundTruth as e:
             notes.append(f"`{name}`: no cross-line truth, so no column: {e}.")
     names = [*BACKBONES, f"{DEFAULT_BACKBONE}@128x64"]
+    crops = ", ".join(f"{name} {w} × {h} ({FOOTPRINT_M[0] / w:.3f} m/px)"
+                      for name in BACKBONES for w, h in [backbone_class(name).CROP_SIZE])
     start = time.perf_counter()
     table = backbone_table(names, columbus if columbus.is_dir() else None, setup, crosslines, max_cars=300)
     seconds = time.perf_counter() - start
@@ -324,8 +328,8 @@ def reid_section(work: Path) -> list[str]:
             f"({seconds / 60:.0f} min on this machine). Top-1 re-identification with the Omni-Modeler's defaults "
             "(32 letters, 256 words, soft histograms + HSV block, crops of 6.4 × 3.2 m of ground, long axis horizontal, "
             "brighter half left) on each backbone, fitted on each protocol's own crops without labels; the crops are "
-            "96 × 48 px (0.067 m/px) for vgg11, 128 × 64 (0.05 m/px) for the others, and `vgg11@128x64` is vgg11 at "
-            "the crop it had before #15 (0.05 m/px: 1.8 × the MACs). The last "
+            f"{crops}, and `vgg11@128x64` is vgg11 at the crop it had before #15 (0.05 m/px: 1.8 × the MACs). "
+            "The last "
             f"row is the HSV colour histogram alone. Shipped default: `{DEFAULT_BACKBONE}`; another backbone becomes "
             "the default only if it is clearly better on the real data and not worse on the simulator (see the "
             "paired counts below).", "",

@@ -139,11 +139,11 @@ def test_labels_give_each_visible_car_a_box_of_its_true_size(small_world, small_
     assert 0.8 < np.median(sizes) < 1.2  # the long side of the box is about the car's length
 
 
-
 def test_a_flight_names_its_world_from_where_it_stands_not_where_it_was_staged(small_world, small_flight):
     """The flight is written in a staging folder one level deeper and then moved: the path is from its place."""
     cars, _ = flight_cars(small_flight)
     assert [c["id"] for c in cars] == [c.id for c in load_world(small_world).cars]
+
 
 CITY_ARGS = ["--districts", "1x2", "--district-m", "400", "--fps", "0.1", "--gsd", "0.2", "--map-gsd", "0.4", "-q"]
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import cv2
@@ -332,8 +333,6 @@ def test_an_onnx_export_of_other_weights_is_replaced(tmp_path, monkeypatch):
 
 def test_threads_that_first_use_a_backbone_together_share_one_runtime(monkeypatch):
     """Dask's in-process workers are threads: two exporting one cache file at once once fell back to torch."""
-    import threading
-
     from keyregion.encoders import backbones
 
     built, started = [], threading.Barrier(2)
