@@ -467,6 +467,27 @@ def real_keypoints_section(work: Path) -> list[str]:
             "![line 4](img/crossline_ilkeston_line4_xfeat.png) |", ""]
 
 
+def brighton_keypoints_section(work: Path) -> list[str]:
+    """brighton-beach: each line localized by keypoints against an aligned kr-mosaic of the others (kr-eval real)."""
+    from keyregion.bench.crossline import brighton_keypoints
+
+    data = default_data() / "brighton-beach"
+    if not data.is_dir():
+        return ["## Real flight: brighton-beach, keypoint localization against a mosaic of its other lines", "",
+                f"(`{data}` not found on this machine: this section was not regenerated.)", ""]
+    tables = brighton_keypoints(data, work / "brighton-keypoints")
+    made = work / "brighton-keypoints"
+    mosaic = cv2.imread(str(made / "map12_loc3_mosaic.png"))
+    scale = 700 / mosaic.shape[1]
+    save_png(IMG / "crossline_brighton_mosaic12.png", cv2.cvtColor(cv2.resize(mosaic, None, fx=scale, fy=scale,
+                                                                 interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
+    shutil.copy(made / "map12_loc3_sift_track.png", IMG / "crossline_brighton_line3_sift.png")
+    return [*(line for table in tables for line in table.markdown(machine())),
+            "", "The aligned mosaic of lines 1 + 2 (`kr-mosaic`) and line 3 localized against it (SIFT):", "",
+            "| mosaic | line 3 |", "|---|---|",
+            "| ![mosaic](img/crossline_brighton_mosaic12.png) | ![line 3](img/crossline_brighton_line3_sift.png) |", ""]
+
+
 def keypoints_section(work: Path) -> list[str]:
     """The keypoint engines: same-day vs other-day map, CLAHE, cold start, a 4× map (issue #6)."""
     from keyregion.bench.keypoints import keypoint_section
@@ -1060,6 +1081,7 @@ SECTIONS = {"simulator": simulator_section, "detection": detection_section, "pip
             "keypoints": keypoints_section, "satellite": satellite_section, "real_flights": real_flights_section,
             "columbus": columbus_section, "quick": quick_section, "speed": speed_section,
             "endurance": endurance_section, "fusion": fusion_section, "real_keypoints": real_keypoints_section,
+            "brighton_keypoints": brighton_keypoints_section,
             "scale": scale_section, "knn": knn_section, "city": city_section, "video_speed": video_speed_section}
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from keyregion.alignment import align_frames
 from keyregion.calibration import CalibrationConfig
 from keyregion.fileio import atomic_files, check_new
 from keyregion.flight import Flight
@@ -33,6 +34,9 @@ from .map import calibration_line
               help="--georef keypoints: map index file (kr-index); built and saved here when missing.")
 @click.option("--self-calibrate/--no-self-calibrate", default=True, show_default=True,
               help="--georef telemetry: refine the logged camera attitudes from overlapping frames first.")
+@click.option("--align/--no-align", default=True, show_default=True,
+              help="--georef telemetry: fit the frames to each other where they overlap (turns, shifts, one scale), "
+                   "GPS as the prior, so that seams meet.")
 @click.option("--max-pixels", type=click.IntRange(min=1), default=MAX_MOSAIC_PIXELS, show_default=True,
               help="Refuse a bigger mosaic (it is held in memory while frames are warped into it).")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=90, show_default=True,
@@ -41,7 +45,7 @@ from .map import calibration_line
 @overwrite_option
 @quiet_option
 @json_option
-def mosaic_command(flight_path, output, gsd_m, georef, map_path, engine, index_path, self_calibrate, max_pixels,
+def mosaic_command(flight_path, output, gsd_m, georef, map_path, engine, index_path, self_calibrate, align, max_pixels,
                    jpeg_quality, png, overwrite, quiet, as_json) -> None:
     if output.suffix.lower() not in (".tif", ".tiff"):
         raise click.BadParameter(f"{output}: a mosaic is a GeoTIFF; name it .tif", param_hint="-o")
@@ -55,14 +59,18 @@ def mosaic_command(flight_path, output, gsd_m, georef, map_path, engine, index_p
     georeferencer = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet,
                                          calibrate=calibrate, engine=engine)
     georefs = georeference_frames(flight, georeferencer, progress=not quiet)
-    mosaic = build_mosaic(flight, georefs, georeferencer.frame, config, progress=not quiet)
+    alignment = align_frames(flight, georefs, flight.telemetry) if align and georef == "telemetry" else None
+    mosaic = build_mosaic(flight, alignment.georefs if alignment else georefs, georeferencer.frame, config,
+                          progress=not quiet)
     with atomic_files(outputs, overwrite) as stage:
         mosaic.write(stage(output), config.jpeg_quality)
         if png:
             save_png(stage(png), mosaic.preview())
     summary = {**mosaic.summary(), "georef": georef, "output": str(output),
-               "seconds": round(time.perf_counter() - start, 2), **({"png": str(png)} if png else {})}
+               "seconds": round(time.perf_counter() - start, 2), **({"png": str(png)} if png else {}),
+               **({"alignment": alignment.summary()} if alignment else {})}
     lines = [calibration_line(georeferencer.calibration)] if calibrate is not None else []
+    lines += [alignment.line()] if alignment else []
     report(summary, as_json, [*lines,
         f"{summary['placed_frames']}/{summary['frames']} frames placed ({georef}) → {summary['width']}×"
         f"{summary['height']} px at {summary['gsd_m']} m/px, {summary['crs']}, {summary['coverage']:.0%} covered, "

@@ -73,6 +73,8 @@ def test_cli_writes_the_geotiff_and_preview_from_telemetry(mapping_flight, tmp_p
     assert summary["gsd_m"] == 0.25 and summary["crs"].startswith("EPSG:326")
     assert ReferenceMap.open(out).gsd_m == pytest.approx(0.25, rel=1e-3)
     assert cv2.imread(str(png)).shape[:2] == (summary["height"], summary["width"])
+    fit = summary["alignment"]  # on by default: the simulator's GPS noise leaves seams that alignment closes
+    assert fit["pairs"] > 0 and fit["misfit_after_m"]["median"] < 0.5 * fit["misfit_before_m"]["median"]
     code, _, err = run(kr_mosaic, [mapping_flight, "-o", out, "-q"])
     assert code == 2 and "exists" in one_line(err)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ..calibration import CalibrationConfig
 from ..flight import Flight, TruthRow
+from ..alignment import align_frames
 from ..geo import ReferenceMap
 from ..georeference import flight_georeferencer
 from ..localization import build_localizer, locate_flight
@@ -62,14 +63,16 @@ class EngineRun:
 
 def line_mosaic(flight: Flight, frames: list[int], out: Path,
                 config: MosaicConfig = MosaicConfig()) -> tuple[Path, dict]:
-    """The mosaic GeoTIFF of some of `flight`'s frames, placed from their telemetry (self-calibrated),
-    and its preview PNG beside it; with the mosaic's summary."""
+    """The mosaic GeoTIFF of some of `flight`'s frames, placed from their telemetry (self-calibrated)
+    and aligned to each other as kr-mosaic does, and its preview PNG beside it; with the mosaic's
+    summary (the alignment's under "alignment")."""
     lines = Flight.open(sub_flight(flight, frames, out.with_suffix("")))
     georef = flight_georeferencer("telemetry", lines, calibrate=CalibrationConfig())
-    mosaic = build_mosaic(lines, georeference_frames(lines, georef), georef.frame, config)
+    alignment = align_frames(lines, georeference_frames(lines, georef), lines.telemetry)
+    mosaic = build_mosaic(lines, alignment.georefs, georef.frame, config)
     path = mosaic.write(out, config.jpeg_quality)
     save_png(out.with_suffix(".png"), mosaic.preview())
-    return path, mosaic.summary()
+    return path, {**mosaic.summary(), "alignment": alignment.summary()}
 
 
 def truth_of(flight: Flight, frames: Sequence[int]) -> list[TruthRow]:
@@ -136,17 +139,21 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
     for split in cross_line_splits(lines, targets):
         mapped = [f for line in split.mapped for f in lines[line]]
         path, summary = line_mosaic(flight, mapped, work / f"{split.tag}_mosaic.tif")
+        fit = summary["alignment"]
         mosaics.append(f"lines {' + '.join(map(str, split.mapped))}: {summary['placed_frames']}/{summary['frames']} "
                        f"photos, {summary['width']}×{summary['height']} px at {summary['gsd_m']} m/px "
-                       f"({summary['crs']})")
+                       f"({summary['crs']}), aligned on {fit['pairs']} pairs: matched points "
+                       f"{fit['misfit_before_m']['median']:.2f} → {fit['misfit_after_m']['median']:.2f} m apart, "
+                       f"scale ×{fit['median_scale']:.3f}")
         target = sub_flight(flight, list(lines[split.target]), work / f"{split.tag}_loc", gps=False)
         truth = truth_of(flight, lines[split.target])
         ref_map = ReferenceMap.open(path)
         runs += [locate_line(label, target, ref_map, truth, work / f"{split.tag}_{_slug(label)}_track.png", split)
                  for label in engines]
     c = flight.camera
-    protocol = ("Per split: the other lines mosaicked by `kr-mosaic MAPLINES --georef telemetry` (self-calibrated; "
-                "**the mapping lines' EXIF GPS places them**, as a mapping flight's GPS may), then the line localized "
+    protocol = ("Per split: the other lines mosaicked by `kr-mosaic MAPLINES --georef telemetry` (self-calibrated, "
+                "then aligned to each other; **the mapping lines' EXIF GPS places them**, as a mapping flight's GPS "
+                "may), then the line localized "
                 "by `kr-locate LINE --mode ENGINE --map MOSAIC.tif` with its lat/lon blanked (height and heading "
                 "kept), cold-started over the whole mosaic (a lost frame re-acquired in widened windows, then by a "
                 "cold start; every registration through the quality gate of `RegistrarConfig`), scored afterwards "

@@ -7,6 +7,12 @@ Each UAV image is registered as a frame by the production `Registrar` at a cold 
 unknown scale (the satellite image is the map), and the provided correspondences are
 reprojected through the homography it returns. They are themselves noisy (a homography fitted
 to them leaves a median of ~4 px), so that floor is printed beside the engines.
+
+The UAV images are not camera frames: they were rotated and resampled before publication, and
+the correspondences' own homographies have local affine parts x1.4 and x1.5 anisotropic, which
+the quality gate (built for frames off a near-nadir camera, x1.1) refuses. Each engine is
+therefore run twice: with kr-locate's gate, and with its footprint limits opened to what such a
+re-warped image may show (`PREWARPED`).
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ ENGINES = {"SIFT, CLAHE": ("sift", {"clahe": True}), "SIFT, raw": ("sift", {"cla
            "LightGlue ALIKED-rot, raw, half size": ("lightglue", {}),
            "LightGlue ALIKED-rot, raw, full size": ("lightglue", {"resize": 1.0}),
            "LighterGlue XFeat, raw": ("lightglue", {"features": "xfeat", "resize": 1.0})}
+PREWARPED = {"max_anisotropy": 1.6, "max_aspect_change": 1.5, "max_corner_deviation_deg": 40.0}
+"""Footprint limits for a published, already re-warped UAV image (kr-locate's: x1.1, x1.3, 25 deg)."""
 
 
 @dataclass(frozen=True)
@@ -75,9 +83,19 @@ def stats(err: np.ndarray, gsd_m: float | None) -> str:
     return " | ".join(cells)
 
 
-def register(engine: str, options: dict, pair: Pair, scale: float | None = None):
+def anisotropy(hom: np.ndarray, pair: Pair) -> float:
+    """Ratio of the singular values of `hom`'s local affine part at the UAV image's centre (the gate's check)."""
+    from ..fitting import jacobian_at
+
+    h, w = cv2.imread(str(pair.uav)).shape[:2]
+    sv = np.linalg.svd(jacobian_at(hom, w / 2.0, h / 2.0), compute_uv=False)
+    return float(sv[0] / sv[1])
+
+
+def register(engine: str, options: dict, pair: Pair, scale: float | None = None, gate: dict | None = None):
     """The production cold start: index the satellite image, register the UAV image at unknown
-    scale, or at `scale` (satellite px per UAV px) where it is given."""
+    scale, or at `scale` (satellite px per UAV px) where it is given; `gate` overrides the
+    registrar's footprint limits (`PREWARPED`)."""
     from ..geo import ReferenceMap
     from ..matchers import make_matcher
     from ..mapindex import IndexConfig, MapIndex
@@ -90,9 +108,22 @@ def register(engine: str, options: dict, pair: Pair, scale: float | None = None)
     start = time.perf_counter()
     index = MapIndex.build(ref_map, matcher, IndexConfig(tile_px=512))
     gsd = None if scale is None else scale * ref_map.gsd_m
-    registrar = IndexRegistrar(index, matcher, RegistrarConfig(scale_pyramid=SCALES))
+    registrar = IndexRegistrar(index, matcher, RegistrarConfig(scale_pyramid=SCALES, **(gate or {})))
     reg = registrar.register(rgb(pair.uav), frame_gsd_m=gsd)
     return reg, time.perf_counter() - start
+
+
+def overlay(path: Path, pair: Pair, hom: np.ndarray) -> None:
+    """A PNG of the satellite image with the registered UAV image laid over it in a checkerboard:
+    roads that run on across the squares' edges show the registration is right."""
+    from ..plots import save_png
+
+    sat, uav = rgb(pair.satellite), rgb(pair.uav)
+    warped = cv2.warpPerspective(uav, hom, (sat.shape[1], sat.shape[0]))
+    rows, cols = np.indices(sat.shape[:2])
+    squares = ((rows // 64 + cols // 64) % 2 == 0) & (warped.max(axis=2) > 0)
+    sat[squares] = warped[squares]
+    save_png(path, sat)
 
 
 def loftr_note() -> str:
@@ -108,7 +139,6 @@ def loftr_note() -> str:
 
 def satellite_pairs_section(data: Path, work: Path) -> list[str]:
     """Markdown lines: per pair and engine, registered or not, inliers, error of the given correspondences."""
-    del work  # everything is read in place
     import torch
 
     torch.set_num_threads(1)
@@ -119,24 +149,32 @@ def satellite_pairs_section(data: Path, work: Path) -> list[str]:
              "provided correspondences through the returned homography: median / mean / p90, in satellite px "
              "and (exampleOfData only, ~0.54 m/px from metaData) metres. Pair 2 has no correspondences: only "
              "whether a homography passed the footprint checks. Rows marked *oracle* are told the scale of the "
-             "correspondences' own homography, to tell a failed scale search from failed matching. One torch "
-             "thread; seconds include indexing the satellite image.", "",
+             "correspondences' own homography, to tell a failed scale search from failed matching. Rows marked "
+             "*re-warped gate* open the footprint limits to what a published, already rotated and resampled image "
+             f"may show (anisotropy x{PREWARPED['max_anisotropy']:g}, aspect x{PREWARPED['max_aspect_change']:g}, "
+             f"corners {PREWARPED['max_corner_deviation_deg']:g}°; kr-locate's gate: x1.1, x1.3, 25°): the "
+             "correspondences' own homographies (the floor rows) are more anisotropic than kr-locate's gate "
+             "allows. One torch thread; seconds include indexing the satellite image.", "",
              "| pair | engine | registered | inliers / matches | error px | error m | scale | rotation | s |",
              "|---|---|---|---|---|---|---|---|---|"]
+    registered: dict[str, tuple[Pair, str, np.ndarray]] = {}
     for pair in pairs(data):
         query = reference = None
-        runs = [(label, engine, options, None) for label, (engine, options) in ENGINES.items()]
+        runs = [(label, engine, options, None, None) for label, (engine, options) in ENGINES.items()]
+        runs += [(f"{label}, re-warped gate", engine, options, None, PREWARPED)
+                 for label, (engine, options) in ENGINES.items()]
         if pair.query is not None:
             query, reference = np.loadtxt(pair.query), np.loadtxt(pair.reference)
             floor, mask = cv2.findHomography(query + 0.5, reference + 0.5, cv2.RANSAC, 5.0)
             oracle = math.sqrt(abs(np.linalg.det(floor[:2, :2])))
-            lines.append(f"| {pair.name} | homography fitted to the correspondences (floor) | – | "
+            lines.append(f"| {pair.name} | homography fitted to the correspondences (floor; anisotropy "
+                         f"x{anisotropy(floor, pair):.2f}) | – | "
                          f"{int(mask.sum())} / {len(query)} | {stats(errors_px(floor, query, reference), pair.gsd_m)} "
                          f"| {oracle:.2f} | – | – |")
-            runs += [(f"{label}, scale given ({oracle:.2f}, oracle)", engine, options, oracle)
+            runs += [(f"{label}, scale given ({oracle:.2f}, oracle)", engine, options, oracle, None)
                      for label, (engine, options) in ENGINES.items()]
-        for label, engine, options, scale in runs:
-            reg, seconds = register(engine, options, pair, scale)
+        for label, engine, options, scale, gate in runs:
+            reg, seconds = register(engine, options, pair, scale, gate)
             verdict = "yes" if reg.ok else f"no: {reg.reason}"
             if reg.ok and query is not None:
                 err = stats(errors_px(reg.homography, query, reference), pair.gsd_m)
@@ -145,5 +183,18 @@ def satellite_pairs_section(data: Path, work: Path) -> list[str]:
             geometry = f"{reg.scale:.2f} | {reg.rotation_deg:.1f}°" if reg.ok else "– | –"
             lines.append(f"| {pair.name} | {label} | {verdict} | {reg.inliers} / {reg.matches} | {err} | {geometry} "
                          f"| {seconds:.1f} |")
-    return lines + ["", loftr_note(), ""]
+            if reg.ok:
+                registered.setdefault(pair.name, (pair, label, reg.homography))
+    lines += ["", loftr_note(), ""]
+    if registered:
+        lines.append("Each pair's first registration laid over its satellite image (a checkerboard of 64 px squares: "
+                     "roads run on across the squares' edges where it is right), written under OUT and not reproduced "
+                     "here, since the satellite images are Google / Esri tiles for evaluation only:")
+        lines.append("")
+        for k, (pair, label, hom) in enumerate(registered.values()):
+            png = work / f"satellite_pair{k}_overlay.png"
+            overlay(png, pair, hom)
+            lines.append(f"- {pair.name}, {label}: `{png.name}`")
+        lines.append("")
+    return lines
 
