@@ -44,6 +44,9 @@ from .georeference import FrameGeoref
 from .mosaic import frame_footprint
 
 
+COMPASS_OVERRULED_DEG = 30.0  # kr-locate's own heading gate (RegistrarConfig.max_heading_error_deg)
+
+
 @dataclass(frozen=True)
 class AlignConfig:
     """Priors and robustness of the alignment; `matching` is how frames are paired and matched
@@ -85,23 +88,37 @@ class Alignment:
     matches: int
     before: Consistency
     after: Consistency
+    reason: str = ""  # why the fit was not used ('' if it was); the georeferences are then as given
+
+    @property
+    def overruled(self) -> list[int]:
+        """Frames turned more than `COMPASS_OVERRULED_DEG` from their logged heading: their compass
+        disagrees with what the overlapping photos show (a wrong yaw in the log)."""
+        return [f.frame for f in self.corrections if abs(f.rotation_deg) > COMPASS_OVERRULED_DEG]
 
     def summary(self) -> dict:
         c = self.corrections
-        return {"pairs": self.pairs, "matches": self.matches,
+        return {"pairs": self.pairs, "matches": self.matches, "used": not self.reason,
+                **({"reason": self.reason} if self.reason else {}), "compass_overruled": self.overruled,
                 "misfit_before_m": {"median": round(self.before.median_m, 3), "p90": round(self.before.p90_m, 3)},
                 "misfit_after_m": {"median": round(self.after.median_m, 3), "p90": round(self.after.p90_m, 3)},
                 "median_shift_m": round(float(np.median([f.shift_m for f in c])), 3) if c else 0.0,
-                "median_scale": round(float(np.median([f.scale for f in c])), 4) if c else 1.0}
+                "scale": round(c[0].scale, 4) if c else 1.0}
 
     def line(self) -> str:
         """One line for a command's output."""
         s = self.summary()
         if not self.pairs:
             return "alignment: no overlapping frames matched, frames placed as georeferenced"
+        if self.reason:
+            return f"alignment not used ({self.reason}): frames placed as georeferenced"
+        turned = self.overruled
+        warn = (f"; the logged heading of {len(turned)} frame(s) ({', '.join(map(str, turned[:8]))}"
+                f"{', …' if len(turned) > 8 else ''}) was overruled by their overlaps: check the log's yaw"
+                if turned else "")
         return (f"alignment: {self.pairs} overlapping pairs, {self.matches} matches; matched points "
                 f"{s['misfit_before_m']['median']:.2f} → {s['misfit_after_m']['median']:.2f} m apart (median); "
-                f"frames moved {s['median_shift_m']:.2f} m, scaled ×{s['median_scale']:.3f} (median)")
+                f"frames moved {s['median_shift_m']:.2f} m, flight scaled ×{s['scale']:.3f}{warn}")
 
 
 def overlapping(footprints: Sequence[np.ndarray], min_overlap: float) -> list[tuple[int, int]]:
@@ -247,17 +264,18 @@ def _rotation(rad: float) -> np.ndarray:
 
 
 def align_frames(flight: Flight, georefs: Sequence[FrameGeoref], rows: Sequence[TelemetryRow],
-                 config: AlignConfig = AlignConfig()) -> Alignment:
+                 config: AlignConfig = AlignConfig(), progress: bool = False) -> Alignment:
     """`georefs` (one per row of `rows`, in the same order) with every placed frame corrected so that
     overlapping frames agree (see the module's docstring); frames that cannot be placed stay as they are."""
     w, h = flight.camera.width, flight.camera.height
     placed = [k for k, g in enumerate(georefs) if g.ok and frame_footprint(g, w, h) is not None]
     if len(placed) < 2:
-        return Alignment(tuple(georefs), (), 0, 0, Consistency.of(np.zeros(0)), Consistency.of(np.zeros(0)))
+        none = Consistency.of(np.zeros(0))
+        return Alignment(tuple(georefs), (), 0, 0, none, none)
     footprints = [frame_footprint(georefs[k], w, h) for k in placed]
     pairs = overlapping(footprints, config.matching.min_overlap)
     sub_rows = [rows[k] for k in placed]
-    found: list[PairMatches] = match_frames(flight, sub_rows, pairs, config.matching) if pairs else []
+    found: list[PairMatches] = match_frames(flight, sub_rows, pairs, config.matching, progress) if pairs else []
     sub = [georefs[k] for k in placed]
     ground = [(m.a, m.b, sub[m.a].project(m.uv_a), sub[m.b].project(m.uv_b)) for m in found]
     centres = np.array([g.project(np.array([w / 2.0, h / 2.0])) for g in sub])
@@ -287,8 +305,23 @@ def align_frames(flight: Flight, georefs: Sequence[FrameGeoref], rows: Sequence[
         d = [np.linalg.norm(_apply(transforms[i], gi) - _apply(transforms[j], gj), axis=1) for i, j, gi, gj in ground]
         return Consistency.of(np.concatenate(d) if d else np.zeros(0))
 
-    return Alignment(tuple(aligned), tuple(corrections), len(found), sum(len(m.uv_a) for m in found),
-                     misfit([np.eye(3)] * len(sub)), misfit(sims))
+    before, after = misfit([np.eye(3)] * len(sub)), misfit(sims)
+    count = sum(len(m.uv_a) for m in found)
+    reason = refusal(scale, before, after, config)
+    if reason:  # never a worse mosaic than the log's
+        return Alignment(tuple(georefs), (), len(found), count, before, before, reason)
+    return Alignment(tuple(aligned), tuple(corrections), len(found), count, before, after)
+
+
+def refusal(scale: float, before: Consistency, after: Consistency, config: AlignConfig) -> str:
+    """Why a fit is not used ('' if it is): its scale at the end of the searched range (the frames
+    do not fit at any plausible scale), or matched points no closer than the log placed them."""
+    if not config.min_scale * 1.02 < scale < config.max_scale / 1.02:
+        return (f"the fitted scale ×{scale:.2f} is at the edge of the searched ×{config.min_scale:g}–"
+                f"×{config.max_scale:g}: the overlaps fit no plausible height")
+    if not after.median_m < before.median_m:
+        return f"matched points came out no closer ({before.median_m:.2f} → {after.median_m:.2f} m apart)"
+    return ""
 
 
 def _apply(hom: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -51,6 +51,7 @@ from .errors import InputError
 from .flight import Flight, TelemetryRow
 from .geo import angle_between_deg
 from .matchers import MATCHERS, Features, Matcher, make_matcher
+from .progress import bar as progress_bar
 from .robust import fit_homography
 
 MODELS = ("frame", "line")
@@ -439,15 +440,17 @@ def match_pair(matcher: Matcher, fa: Features, fb: Features, a: int, b: int, ran
 
 
 def match_frames(flight: Flight, rows: Sequence[TelemetryRow], pairs: Sequence[tuple[int, int]],
-                 config: CalibrationConfig = CalibrationConfig()) -> list[PairMatches]:
+                 config: CalibrationConfig = CalibrationConfig(), progress: bool = False) -> list[PairMatches]:
     """Match the given pairs of frames (`rows[k]` is frame k of a pair); the RANSAC threshold
     is `ransac_m` at the lower of the two logged heights."""
     matcher = config.matcher()
     needed = sorted({k for pair in pairs for k in pair})
     features = {k: matcher.extract_turned(flight.read_frame(rows[k].frame), matcher.frame_rotations_deg,
-                                          config.max_features) for k in needed}
+                                          config.max_features)
+                for k in progress_bar(needed, desc="describe", unit="frame", disable=not progress)}
     px = lambda a, b: max(config.ransac_m * flight.camera.fx / min(rows[a].alt_m, rows[b].alt_m), 1.0)
-    found = (match_pair(matcher, features[a], features[b], a, b, px(a, b), config) for a, b in pairs)
+    found = (match_pair(matcher, features[a], features[b], a, b, px(a, b), config)
+             for a, b in progress_bar(pairs, desc="match", unit="pair", disable=not progress))
     return [m for m in found if m is not None]
 
 

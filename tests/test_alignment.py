@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from keyregion.alignment import AlignConfig, average_turns, fit_corrections, offset_candidates, relative_turn
+from keyregion.alignment import AlignConfig, average_turns, fit_corrections, offset_candidates, refusal, relative_turn
+from keyregion.calibration import Consistency
 from keyregion.errors import InputError
 
 
@@ -75,3 +76,11 @@ def test_scale_and_shifts_bring_matched_points_together_where_gps_and_height_are
 def test_bad_settings_are_refused(bad):
     with pytest.raises(InputError):
         AlignConfig(**bad)
+
+
+def test_a_fit_at_the_edge_of_the_scale_search_or_no_closer_is_not_used():
+    config = AlignConfig()
+    before, closer = Consistency(100, 2.0, 4.0), Consistency(100, 0.2, 0.5)
+    assert refusal(0.9, before, closer, config) == ""
+    assert "edge" in refusal(config.min_scale, before, closer, config)
+    assert "no closer" in refusal(0.9, closer, before, config)

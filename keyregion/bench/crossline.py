@@ -144,7 +144,7 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
                        f"photos, {summary['width']}×{summary['height']} px at {summary['gsd_m']} m/px "
                        f"({summary['crs']}), aligned on {fit['pairs']} pairs: matched points "
                        f"{fit['misfit_before_m']['median']:.2f} → {fit['misfit_after_m']['median']:.2f} m apart, "
-                       f"scale ×{fit['median_scale']:.3f}")
+                       f"scale ×{fit['scale']:.3f}")
         target = sub_flight(flight, list(lines[split.target]), work / f"{split.tag}_loc", gps=False)
         truth = truth_of(flight, lines[split.target])
         ref_map = ReferenceMap.open(path)
