@@ -3,23 +3,26 @@
 Telemetry places each photo by its own GPS fix, height and heading. Consumer GNSS wanders by
 metres between photos taken minutes apart, and the logged height and focal length set every
 footprint's size to within 10-20 %. Overlapping photos then disagree on where the ground is:
-on brighton-beach a point seen by two adjacent lines came out up to 5 m apart, so the mosaic
-showed cars and road edges twice, and no line localized against a mosaic of the others.
+on brighton-beach a point seen by two photos came out 1-5 m apart (27 m where a line's yaw is
+logged half a turn off), so the mosaic showed cars and road edges twice, and no line localized
+against a mosaic of the others.
 
 Here every placed frame gets a ground similarity (a turn and a shift about its footprint
 centre, one scale for the whole flight) on top of its georeference, in two steps:
 
 1. **Turns**, averaged over the graph of matched pairs: each pair measures how far one frame
    is turned against the other; the turns that agree best with all pairs are found from a
-   spanning tree and refined by least squares, and their common offset is the circular median
-   of what the compass says. A compass that is wrong for a minority of frames is outvoted, even
-   by 180 degrees: on brighton-beach the reverse line's logged yaw (flight and gimbal alike) is
-   turned half round against what its photos show (its clock is wrong too).
+   spanning tree and refined by least squares. That fixes them up to one common turn, which
+   the compasses decide: each cluster of frames whose compasses agree proposes one, and the
+   one whose step-2 fit meets best is kept (the GPS steps tell a line flown one way from one
+   flown the other). A compass that is wrong for a whole line is overruled, even by 180
+   degrees: on brighton-beach the reverse line's logged yaw (flight and gimbal alike) is turned
+   half round against what its photos show (its clock is wrong too).
 2. **Scale and shifts**: every keypoint matched between two overlapping frames must land on one
    ground point from both (`match_sigma_m`; a pair counts as at most `pair_matches` independent
    matches, since its matches share one model error), each frame's shift has the GPS's prior
    (`position_sigma_m`), and one scale corrects the logged height and focal length of the
-   whole flight (brighton-beach: x0.935). The shifts are linear for a given scale, and the
+   whole flight (brighton-beach: x0.88-x0.94 by split). The shifts are linear for a given scale, and the
    scale is searched; misfits count in the frames' own metres, or shrinking every frame would
    shrink every misfit and the fit would collapse toward a point.
 
@@ -98,7 +101,7 @@ class Alignment:
 
     def summary(self) -> dict:
         c = self.corrections
-        return {"pairs": self.pairs, "matches": self.matches, "used": not self.reason,
+        return {"pairs": self.pairs, "matches": self.matches, "used": self.pairs > 0 and not self.reason,
                 **({"reason": self.reason} if self.reason else {}), "compass_overruled": self.overruled,
                 "misfit_before_m": {"median": round(self.before.median_m, 3), "p90": round(self.before.p90_m, 3)},
                 "misfit_after_m": {"median": round(self.after.median_m, 3), "p90": round(self.after.p90_m, 3)},

@@ -140,11 +140,12 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
         mapped = [f for line in split.mapped for f in lines[line]]
         path, summary = line_mosaic(flight, mapped, work / f"{split.tag}_mosaic.tif")
         fit = summary["alignment"]
+        aligned = (f"aligned on {fit['pairs']} pairs: matched points {fit['misfit_before_m']['median']:.2f} → "
+                   f"{fit['misfit_after_m']['median']:.2f} m apart, scale ×{fit['scale']:.3f}" if fit["used"]
+                   else f"alignment not used ({fit.get('reason', 'no overlapping frames matched')})")
         mosaics.append(f"lines {' + '.join(map(str, split.mapped))}: {summary['placed_frames']}/{summary['frames']} "
                        f"photos, {summary['width']}×{summary['height']} px at {summary['gsd_m']} m/px "
-                       f"({summary['crs']}), aligned on {fit['pairs']} pairs: matched points "
-                       f"{fit['misfit_before_m']['median']:.2f} → {fit['misfit_after_m']['median']:.2f} m apart, "
-                       f"scale ×{fit['scale']:.3f}")
+                       f"({summary['crs']}), {aligned}")
         target = sub_flight(flight, list(lines[split.target]), work / f"{split.tag}_loc", gps=False)
         truth = truth_of(flight, lines[split.target])
         ref_map = ReferenceMap.open(path)

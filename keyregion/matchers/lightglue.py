@@ -80,7 +80,8 @@ class LightGlueConfig:
     At 0.5 a tracked frame took 1.7 s on one idle core and 0.95 s on two (ALIKED a quarter of it,
     LightGlue the rest) and locked 94 % (mean error 2.3 m, median 0.75 m); at 1.0, 100 % (0.62 m) in
     1.5 to 2 times the CPU time. On the real pairs 0.5 registered two of the three (one to 6 px on the
-    given correspondences), 1.0 one. `top_k` caps a frame's keypoints per turn and a map
+    given correspondences, floor 4 px) with the footprint gate opened to their re-warped images,
+    one with kr-locate's gate; 1.0 one. `top_k` caps a frame's keypoints per turn and a map
     window's strongest `map_top_k` are matched (the index keeps more): 512 and 1024 instead of
     1024 and 2048 locked only 75 % (6.3 m). XFeat with LighterGlue is the fast option: 0.41 s on
     one core and 0.26 s on two, locking 100 % (2.0 m) with ``clahe=True`` but 81 % (13 m) raw, on
