@@ -444,48 +444,44 @@ def real_flights_section(work: Path) -> list[str]:
     return lines
 
 
+def _keypoints_pictures(name: str, run, work: Path, mosaic_split: str, lines: dict[int, str], engine: str) -> list[str]:
+    """A cross-line keypoint section (`run`: keyregion.bench.crossline's check of `name`), with the mosaic
+    of `mosaic_split` and the `engine` tracks of `lines` (line → split) copied under docs/img."""
+    heading = f"## Real flight: {name}, keypoint localization against a mosaic of its other lines"
+    data = default_data() / name
+    if not data.is_dir():
+        return [heading, "", f"(`{data}` not found on this machine: this section was not regenerated.)", ""]
+    made = work / f"{name}-keypoints"
+    tables = run(data, made)
+    slug, mapped = name.split("-")[0], mosaic_split.removeprefix("map").split("_")[0]
+    mosaic = cv2.imread(str(made / f"{mosaic_split}_mosaic.png"))
+    scale = 700 / mosaic.shape[1]
+    save_png(IMG / f"crossline_{slug}_mosaic{mapped}.png",
+             cv2.cvtColor(cv2.resize(mosaic, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
+    for line, split in lines.items():
+        shutil.copy(made / f"{split}_{engine}_track.png", IMG / f"crossline_{slug}_line{line}_{engine}.png")
+    shown = " and ".join(f"line {line}" for line in lines)
+    return [*(line for table in tables for line in table.markdown(machine())),
+            "", f"The mosaic of lines {' + '.join(mapped)} (`kr-mosaic`), and {shown} localized against it "
+            f"({engine}):", "", "| mosaic | " + " | ".join(f"line {line}" for line in lines) + " |",
+            "|---|" + "---|" * len(lines),
+            f"| ![mosaic](img/crossline_{slug}_mosaic{mapped}.png) | "
+            + " | ".join(f"![line {line}](img/crossline_{slug}_line{line}_{engine}.png)" for line in lines) + " |", ""]
+
+
 def real_keypoints_section(work: Path) -> list[str]:
     """ilkeston: each line localized by keypoints against a kr-mosaic of the others, per engine (kr-eval real)."""
     from keyregion.bench.crossline import ilkeston_keypoints
 
-    data = default_data() / "ilkeston"
-    if not data.is_dir():
-        return ["## Real flight: ilkeston, keypoint localization against a mosaic of its other lines", "",
-                f"(`{data}` not found on this machine: this section was not regenerated.)", ""]
-    tables = ilkeston_keypoints(data, work / "ilkeston-keypoints")
-    made = work / "ilkeston-keypoints"
-    mosaic = cv2.imread(str(made / "map234_loc1_mosaic.png"))
-    scale = 700 / mosaic.shape[1]
-    save_png(IMG / "crossline_ilkeston_mosaic234.png", cv2.cvtColor(cv2.resize(mosaic, None, fx=scale, fy=scale,
-                                                                  interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
-    for line, split in ((1, "map234_loc1"), (4, "map123_loc4")):
-        shutil.copy(made / f"{split}_xfeat_track.png", IMG / f"crossline_ilkeston_line{line}_xfeat.png")
-    return [*(line for table in tables for line in table.markdown(machine())),
-            "", "The mosaic of lines 2 + 3 + 4 (`kr-mosaic`), and line 1 and line 4 localized against theirs (XFeat):", "",
-            "| mosaic | line 1 | line 4 |", "|---|---|---|",
-            "| ![mosaic](img/crossline_ilkeston_mosaic234.png) | ![line 1](img/crossline_ilkeston_line1_xfeat.png) | "
-            "![line 4](img/crossline_ilkeston_line4_xfeat.png) |", ""]
+    return _keypoints_pictures("ilkeston", ilkeston_keypoints, work, "map234_loc1",
+                               {1: "map234_loc1", 4: "map123_loc4"}, "xfeat")
 
 
 def brighton_keypoints_section(work: Path) -> list[str]:
-    """brighton-beach: each line localized by keypoints against an aligned kr-mosaic of the others (kr-eval real)."""
+    """brighton-beach: each line localized by keypoints against a kr-mosaic of the others (kr-eval real)."""
     from keyregion.bench.crossline import brighton_keypoints
 
-    data = default_data() / "brighton-beach"
-    if not data.is_dir():
-        return ["## Real flight: brighton-beach, keypoint localization against a mosaic of its other lines", "",
-                f"(`{data}` not found on this machine: this section was not regenerated.)", ""]
-    tables = brighton_keypoints(data, work / "brighton-keypoints")
-    made = work / "brighton-keypoints"
-    mosaic = cv2.imread(str(made / "map12_loc3_mosaic.png"))
-    scale = 700 / mosaic.shape[1]
-    save_png(IMG / "crossline_brighton_mosaic12.png", cv2.cvtColor(cv2.resize(mosaic, None, fx=scale, fy=scale,
-                                                                 interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
-    shutil.copy(made / "map12_loc3_sift_track.png", IMG / "crossline_brighton_line3_sift.png")
-    return [*(line for table in tables for line in table.markdown(machine())),
-            "", "The aligned mosaic of lines 1 + 2 (`kr-mosaic`) and line 3 localized against it (SIFT):", "",
-            "| mosaic | line 3 |", "|---|---|",
-            "| ![mosaic](img/crossline_brighton_mosaic12.png) | ![line 3](img/crossline_brighton_line3_sift.png) |", ""]
+    return _keypoints_pictures("brighton-beach", brighton_keypoints, work, "map12_loc3", {3: "map12_loc3"}, "sift")
 
 
 def keypoints_section(work: Path) -> list[str]:
