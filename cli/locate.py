@@ -164,6 +164,8 @@ def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs
               help="Once locked, detect only in the slices where the filter puts enough identities and keep the "
                    "descriptors of cars seen in the last frame (--no-focus: every frame whole, every car encoded).")
 @click.option("--init", "init_latlon", callback=_latlon, help="Rough start position LAT,LON (else a global search).")
+@click.option("--no-compass", is_flag=True,
+              help="Ignore the flight's logged heading (a compass not to be trusted): no fit is refused for its turn.")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
 @click.option("--mavlink", "mavlink_url", help=f"Stream the estimate over MAVLink 2, e.g. {DEFAULT_URL}.")
@@ -187,10 +189,11 @@ def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, index_path, gsd_factors, track_mpx,
            weights_path, engine_options, output, truth_path, k, prob_threshold, level_from_overlaps, chain_frames, focus,
-           init_latlon, coast_s, mavlink_url, mavlink_profile, mavlink_rate, mavlink_vision, realtime, dashboard_path,
-           detector, detections_path, backbone_weights, overwrite, quiet, as_json, live) -> None:
+           init_latlon, no_compass, coast_s, mavlink_url, mavlink_profile, mavlink_rate, mavlink_vision, realtime,
+           dashboard_path, detector, detections_path, backbone_weights, overwrite, quiet, as_json, live) -> None:
     _flight_or_live(flight_path, live, {"--realtime": realtime, "--level-from-overlaps": level_from_overlaps,
-                                        "--detections": detections_path, "--dashboard": dashboard_path})
+                                        "--detections": detections_path, "--dashboard": dashboard_path,
+                                        "--no-compass": no_compass})
     output = output or Path(f"{Path(flight_path).name if live is None else 'live'}_track.csv")
     outputs = output_set(output)
     if dashboard_path:  # a name no codec writes fails before any frame is processed
@@ -198,6 +201,8 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
         outputs["dashboard"] = dashboard_path
     check_new(outputs.values(), overwrite)
     flight = Flight.open(flight_path) if live is None else None
+    if no_compass:
+        flight = flight.without_compass()
     if level_from_overlaps:
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
     truth = read_truth(truth_path) if truth_path else None

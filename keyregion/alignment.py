@@ -152,7 +152,8 @@ def _wrap(rad: np.ndarray | float) -> np.ndarray | float:
 def relative_turn(gi: np.ndarray, gj: np.ndarray) -> float:
     """The rotation (radians, anticlockwise) that best turns points `gj` onto `gi` about their centroids."""
     a, b = gi - gi.mean(axis=0), gj - gj.mean(axis=0)
-    return math.atan2(float(np.sum(b[:, 0] * a[:, 1] - b[:, 1] * a[:, 0])), float(np.sum(b[:, 0] * a[:, 0] + b[:, 1] * a[:, 1])))
+    cross = float(np.sum(b[:, 0] * a[:, 1] - b[:, 1] * a[:, 0]))
+    return math.atan2(cross, float(np.sum(b * a)))
 
 
 def average_turns(n: int, turns: Sequence[tuple[int, int, float, float]]) -> tuple[np.ndarray, list[list[int]]]:

@@ -29,7 +29,7 @@ import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import IO, BinaryIO
 
@@ -132,6 +132,12 @@ class Flight:
     @property
     def frames(self) -> list[int]:
         return [row.frame for row in self.telemetry]
+
+    def without_compass(self) -> "Flight":
+        """The flight with its logged headings dropped: for a compass that is not to be trusted
+        (brighton-beach's reverse line logs a yaw half a turn off what its photos show). Nothing
+        then gates a fit by the heading or turns a prior by it; the turns come from the images."""
+        return replace(self, telemetry=tuple(replace(row, heading_deg=None) for row in self.telemetry))
 
     @property
     def frame_names(self) -> list[str]:

@@ -317,3 +317,29 @@ def test_kr_locate_runs_the_built_in_detector_when_given_no_detections_file(kr_m
     assert summary["frames"] == len(read_rows(track)[1]) > 0
     # a frame is encoded only when its detector found at least three cars in it
     assert summary["stage_seconds"]["detect"] > 0 and "encode" in summary["stage_seconds"]
+
+
+def test_kr_locate_no_compass_localizes_a_flight_whose_logged_heading_is_half_a_turn_off(
+        locate_flight_folder, pipeline_world, tmp_path):
+    # brighton-beach's reverse line: its yaw logged 180 deg off what its photos show
+    flight = tmp_path / "flight"
+    shutil.copytree(locate_flight_folder, flight)
+    rows = list(csv.DictReader((flight / "telemetry.csv").open()))
+    for row in rows:
+        row["heading_deg"] = f"{(float(row['heading_deg']) + 180.0) % 360.0:.3f}"
+    with (flight / "telemetry.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    argv = [flight, "--mode", "sift", "--map", pipeline_world / "map.tif", "-q", "--json",
+            "--truth", locate_flight_folder / "truth.csv"]
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "compass.csv"])
+    assert code == 0, err
+    trusted = summary_of(out)
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "no-compass.csv", "--no-compass"])
+    assert code == 0, err
+    ignored = summary_of(out)
+    code, out, err = run(kr_locate, [locate_flight_folder, *argv[1:], "-o", tmp_path / "right.csv"])
+    right = summary_of(out)  # the same flight with its compass right
+    assert trusted["lock_rate"] < 0.2 and ignored["lock_rate"] >= max(0.8 * right["lock_rate"], 0.4)
+    assert ignored["median_error_m"] < right["median_error_m"] + 1.0

@@ -39,10 +39,13 @@ from .flights import (WRONG_LOCK_M, Score, Split, cross_line_splits, exif_max_wi
 from .ilkeston import MAX_WIDTH as ILKESTON_WIDTH
 from .tables import Column, Table
 
-ENGINES = {"sift": ("sift", None), "sift --track-mpx 0": ("sift", RegistrarConfig(track_max_mpx=None)),
-           "xfeat": ("xfeat", None), "lightglue": ("lightglue", None)}
-"""Row label → (engine, its registrar's settings; None: kr-locate's defaults). SIFT twice: with the
-tracking budget of the default and with every frame at the mosaic's resolution."""
+ENGINES = {"sift": ("sift", None, True), "sift --track-mpx 0": ("sift", RegistrarConfig(track_max_mpx=None), True),
+           "xfeat": ("xfeat", None, True), "lightglue": ("lightglue", None, True),
+           "sift --no-compass": ("sift", None, False)}
+"""Row label → (engine, its registrar's settings (None: kr-locate's defaults), whether the logged heading
+is used). SIFT with the tracking budget of the default and with every frame at the mosaic's resolution;
+`--no-compass` only where a log's yaw is known to be wrong (brighton-beach)."""
+DEFAULT_ENGINES = ("sift", "sift --track-mpx 0", "xfeat", "lightglue")
 
 
 @dataclass
@@ -85,8 +88,8 @@ def locate_line(label: str, target: Path, ref_map: ReferenceMap, truth: list[Tru
                 split: Split) -> EngineRun:
     """Localize a GPS-blanked line against `ref_map` with one keypoint engine (`ENGINES[label]`), as
     kr-locate does."""
-    flight = Flight.open(target)
-    engine, registrar = ENGINES[label]
+    engine, registrar, compass = ENGINES[label]
+    flight = Flight.open(target) if compass else Flight.open(target).without_compass()
     start = time.perf_counter()
     localizer = build_localizer(engine, flight.camera, ref_map=ref_map, registrar=registrar)
     index_s = time.perf_counter() - start
@@ -128,7 +131,7 @@ def _slug(label: str) -> str:
     return "_".join(label.replace("-", " ").split())
 
 
-def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence[str] = tuple(ENGINES),
+def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence[str] = DEFAULT_ENGINES,
                         targets: Sequence[int] | None = None,
                         notes: Sequence[str] = ()) -> tuple[Table, list[EngineRun]]:
     """Each target line (default: every line of at least two photos) localized by every engine against a
@@ -182,5 +185,8 @@ def brighton_keypoints(data: Path, work: Path) -> list:
     """The brighton-beach lines, each localized by every keypoint engine against a mosaic of the others."""
     width, how = exif_max_width(data)
     flight = import_flight(data, work / "flight", width)
-    table, _ = keypoint_cross_line("brighton-beach", flight, work, notes=[f"Import width from the EXIF: {how}."])
+    table, _ = keypoint_cross_line("brighton-beach", flight, work, (*DEFAULT_ENGINES, "sift --no-compass"), notes=[
+        f"Import width from the EXIF: {how}.",
+        "Line 2's logged yaw (XMP flight and gimbal yaw alike) is half a turn off what its photos show, so kr-locate "
+        "refuses every fit of it for its heading; `sift --no-compass` is kr-locate with the logged heading ignored."])
     return [table]
