@@ -406,7 +406,7 @@ def mavlink_section(work: Path) -> list[str]:
 def _cross_line(prefix: str, cross) -> list[str]:
     """A data set's split table, then kr-locate's track and error pictures of each split (copied to docs/img)."""
     heads, cells = [], {"track": [], "errors": []}
-    for run in (r for r in cross.runs if r.chain_frames == 1):   # the pictures of photo-by-photo localization
+    for run in (r for r in cross.runs if r.chain_frames == 1 and r.compass):   # photo-by-photo localization
         heads.append(f"line {run.split.target} from lines {' + '.join(map(str, run.split.mapped))}")
         for kind, made in run.pictures.items():
             name = f"{prefix}_line{run.split.target}_{kind}.png"

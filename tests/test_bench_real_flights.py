@@ -148,8 +148,11 @@ def test_a_split_maps_its_lines_and_locates_the_other_with_its_gps_blanked(tmp_p
         return {"warnings": ["sparse"]}
 
     monkeypatch.setattr(flights, "kr", fake_kr)
-    run, chained = flights.run_split(flight, lines, Split((1, 3), 2), tmp_path / "work")
-    kr_map, kr_locate, kr_chained = asked
+    run, chained, ignored = flights.run_split(flight, lines, Split((1, 3), 2), tmp_path / "work", no_compass=True)
+    kr_map, kr_locate, kr_chained, kr_ignored = asked
+    assert "--no-compass" in kr_ignored and "--no-compass" not in kr_locate and not ignored.compass
+    assert ignored.line == "2 (--no-compass)" and ignored.track not in (run.track, chained.track)
+    assert [r[1] for r in flights.table_rows([run, ignored])] == ["2", "2 (--no-compass)"]  # never pooled together
     assert kr_map[:4] == ("kr-map", str(tmp_path / "work" / "map13_loc2_map"), "--georef", "telemetry")
     assert {"--k", "1", "--level-from-overlaps", "--truth"} <= set(kr_locate)
     assert kr_locate[kr_locate.index("--chain-frames") + 1] == "1" and kr_chained[kr_chained.index("--chain-frames") + 1] == "3"

@@ -32,8 +32,9 @@ def brighton_parts(data: Path, work: Path) -> CrossLine:
                        "Seen by hand when this check was written: the reverse line's photos are oriented like the "
                        "outer lines' (along it the scene moves up the image, and its photos match overlapping ones "
                        "of line 1 at a relative rotation of a few degrees, not ~180°), while their XMP gimbal and "
-                       "flight yaw say south-west; kr-locate refuses a fit more than 30° from the logged heading."],
-                      targets=(REVERSE_LINE,))
+                       "flight yaw say south-west; kr-locate refuses a fit more than 30° from the logged heading. "
+                       "The `(--no-compass)` row is kr-locate with the logged heading ignored."],
+                      targets=(REVERSE_LINE,), no_compass=True)
 
 
 def brighton_section(data: Path, work: Path) -> list:

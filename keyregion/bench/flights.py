@@ -160,6 +160,12 @@ class LineRun:
     track: Path
     warnings: list[str] = field(default_factory=list)
     chain_frames: int = 1  # kr-locate --chain-frames
+    compass: bool = True  # False: kr-locate --no-compass
+
+    @property
+    def line(self) -> str:
+        """The localized line as the table names it."""
+        return str(self.split.target) + ("" if self.compass else " (--no-compass)")
 
     @property
     def score(self) -> Score:
@@ -182,10 +188,10 @@ CHAINS = (1, 3)  # kr-locate on its own photos one by one, and with the matches 
 
 
 def run_split(flight: Flight, lines: Mapping[int, Sequence[int]], split: Split, work: Path,
-              chains: Sequence[int] = CHAINS) -> list[LineRun]:
+              chains: Sequence[int] = CHAINS, no_compass: bool = False) -> list[LineRun]:
     """Map the split's lines with `kr-map --georef telemetry`, localize its target line with its
-    lat/lon blanked (`kr-locate --k 1 --level-from-overlaps`, once per `--chain-frames` of `chains`)
-    and read back the scored tracks."""
+    lat/lon blanked (`kr-locate --k 1 --level-from-overlaps`, once per `--chain-frames` of `chains`,
+    and with `no_compass` once more photo by photo with `--no-compass`) and read back the scored tracks."""
     mapped = [f for line in split.mapped for f in lines[line]]
     target = list(lines[split.target])
     map_dir = sub_flight(flight, mapped, work / f"{split.tag}_map")
@@ -194,12 +200,14 @@ def run_split(flight: Flight, lines: Mapping[int, Sequence[int]], split: Split, 
     dictionary = work / f"{split.tag}.json"
     m = kr("kr-map", str(map_dir), "--georef", "telemetry", "-o", str(dictionary), "--overwrite")
     runs = []
-    for chain in chains:
-        track = work / (f"{split.tag}_track.csv" if chain == 1 else f"{split.tag}_chain{chain}_track.csv")
+    for chain, compass in [*((c, True) for c in chains), *([(1, False)] if no_compass else [])]:
+        stem = split.tag + ("" if chain == 1 else f"_chain{chain}") + ("" if compass else "_nocompass")
+        track = work / f"{stem}_track.csv"
         t = kr("kr-locate", str(loc_dir), "--dictionary", str(dictionary), "--k", "1", "--level-from-overlaps",
-               "--chain-frames", str(chain), "--truth", str(truth), "-o", str(track), "--overwrite")
+               "--chain-frames", str(chain), "--truth", str(truth), "-o", str(track), "--overwrite",
+               *([] if compass else ["--no-compass"]))
         runs.append(LineRun(split, len(mapped), int(m["identities"]), read_track_csv(track), photo_names(flight),
-                            track, [*m.get("warnings", []), *t.get("warnings", [])], chain))
+                            track, [*m.get("warnings", []), *t.get("warnings", [])], chain, compass))
     return runs
 
 
@@ -215,14 +223,15 @@ def score_row(mapped: str, target: str, chain: int, photos: str, identities: int
 
 
 def table_rows(runs: Sequence[LineRun]) -> list[list]:
-    """A row per split and chain length, then (with more than one split) every localized frame pooled per chain."""
-    rows = [score_row(" + ".join(map(str, r.split.mapped)), str(r.split.target), r.chain_frames,
+    """A row per split and chain length, then (with more than one split) every localized frame pooled per
+    chain length (and compass)."""
+    rows = [score_row(" + ".join(map(str, r.split.mapped)), r.line, r.chain_frames,
                       f"{r.mapped_photos} / {len(r.points)}", r.identities, r.score) for r in runs]
-    for chain in dict.fromkeys(r.chain_frames for r in runs):
-        same = [r for r in runs if r.chain_frames == chain]
+    for chain, compass in dict.fromkeys((r.chain_frames, r.compass) for r in runs):
+        same = [r for r in runs if (r.chain_frames, r.compass) == (chain, compass)]
         if len(same) > 1:
             pooled = score_track([p for r in same for p in r.points])
-            rows.append(score_row("all splits", ", ".join(str(r.split.target) for r in same), chain,
+            rows.append(score_row("all splits", ", ".join(r.line for r in same), chain,
                                   f"— / {pooled.frames}", None, pooled))
     return rows
 
@@ -233,7 +242,7 @@ def per_photo(run: LineRun) -> str:
         error = "" if p.error_m is None else f" {p.error_m:.1f} m"
         return f"{Path(run.names.get(p.frame, str(p.frame))).stem} {p.status} {p.matches}/{p.inliers}{error}"
     chained = f", {run.chain_frames} frames chained" if run.chain_frames > 1 else ""
-    return (f"Line {run.split.target}{chained} photo by photo (status, matches/inliers, error): "
+    return (f"Line {run.line}{chained} photo by photo (status, matches/inliers, error): "
             + "; ".join(one(p) for p in run.points) + ".")
 
 
@@ -295,11 +304,13 @@ class CrossLine:
 
 
 def cross_line(name: str, title: str, flight: Flight, work: Path, notes: Sequence[str] = (),
-               targets: Sequence[int] | None = None) -> CrossLine:
+               targets: Sequence[int] | None = None, no_compass: bool = False) -> CrossLine:
     """Every split of an imported photo flight run and scored: `targets` (default: every line of at least
-    `MIN_LINE_PHOTOS` photos) each localized from all the other lines."""
+    `MIN_LINE_PHOTOS` photos) each localized from all the other lines (and with `no_compass` once more
+    with the logged heading ignored)."""
     lines = flight_photo_lines(flight)
-    runs = [run for split in cross_line_splits(lines, targets) for run in run_split(flight, lines, split, work)]
+    runs = [run for split in cross_line_splits(lines, targets)
+            for run in run_split(flight, lines, split, work, no_compass=no_compass)]
     c = flight.camera
     scale = f"Frames {c.width}×{c.height} px, {ground_m_per_px(flight):.3f} m/px at the median logged height."
     table = localization_table(f"{name.replace('-', '_')}_localization", f"Real flight: {name}, {title}",
