@@ -59,7 +59,10 @@ def mosaic_command(flight_path, output, gsd_m, georef, map_path, engine, index_p
     georeferencer = flight_georeferencer(georef, flight, ref_map, index_path, progress=not quiet,
                                          calibrate=calibrate, engine=engine)
     georefs = georeference_frames(flight, georeferencer, progress=not quiet)
-    alignment = align_frames(flight, georefs, flight.telemetry, progress=not quiet) if align and georef == "telemetry" else None
+    alignment = None
+    if align and georef == "telemetry":  # from the self-calibration's matches, where it made them
+        made = georeferencer.calibration.photo_matches if georeferencer.calibration else None
+        alignment = align_frames(flight, georefs, flight.telemetry, progress=not quiet, matches=made)
     mosaic = build_mosaic(flight, alignment.georefs if alignment else georefs, georeferencer.frame, config,
                           progress=not quiet)
     with atomic_files(outputs, overwrite) as stage:

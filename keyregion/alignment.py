@@ -37,10 +37,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
-from .calibration import CalibrationConfig, Consistency, PairMatches, match_frames
+from scipy.optimize import minimize_scalar
+
+from .calibration import CalibrationConfig, Consistency, PairMatches, match_frames, overlapping_quads
+from .camera import apply_homography
 from .errors import InputError
 from .flight import Flight, TelemetryRow
 from .georeference import FrameGeoref
@@ -71,19 +73,18 @@ class AlignConfig:
 
 @dataclass(frozen=True)
 class FrameCorrection:
-    """One frame's fitted ground similarity: how far its footprint centre moved (m), its turn
-    (degrees, anticlockwise in east/north) and its scale."""
+    """One frame's fitted correction: how far its footprint centre moved (m) and its turn (degrees,
+    anticlockwise in east/north); the scale is the flight's (`Alignment.scale`)."""
 
     frame: int
     shift_m: float
     rotation_deg: float
-    scale: float
 
 
 @dataclass(frozen=True)
 class Alignment:
-    """The aligned georeferences, and how far apart the two projections of each match were before
-    and after (the seams' misfit)."""
+    """The aligned georeferences, the flight's scale, and how far apart the two projections of each
+    match were before and after (the seams' misfit)."""
 
     georefs: tuple[FrameGeoref, ...]
     corrections: tuple[FrameCorrection, ...]
@@ -91,6 +92,7 @@ class Alignment:
     matches: int
     before: Consistency
     after: Consistency
+    scale: float = 1.0
     reason: str = ""  # why the fit was not used ('' if it was); the georeferences are then as given
 
     @property
@@ -106,7 +108,7 @@ class Alignment:
                 "misfit_before_m": {"median": round(self.before.median_m, 3), "p90": round(self.before.p90_m, 3)},
                 "misfit_after_m": {"median": round(self.after.median_m, 3), "p90": round(self.after.p90_m, 3)},
                 "median_shift_m": round(float(np.median([f.shift_m for f in c])), 3) if c else 0.0,
-                "scale": round(c[0].scale, 4) if c else 1.0}
+                "scale": round(self.scale, 4)}
 
     def line(self) -> str:
         """One line for a command's output."""
@@ -122,19 +124,6 @@ class Alignment:
         return (f"alignment: {self.pairs} overlapping pairs, {self.matches} matches; matched points "
                 f"{s['misfit_before_m']['median']:.2f} → {s['misfit_after_m']['median']:.2f} m apart (median); "
                 f"frames moved {s['median_shift_m']:.2f} m, flight scaled ×{s['scale']:.3f}{warn}")
-
-
-def overlapping(footprints: Sequence[np.ndarray], min_overlap: float) -> list[tuple[int, int]]:
-    """Pairs (i < j) of ground footprints that overlap by `min_overlap` of the smaller one."""
-    quads = [f.astype(np.float32) for f in footprints]
-    areas = [cv2.contourArea(q) for q in quads]
-    pairs = []
-    for i in range(len(quads)):
-        for j in range(i + 1, len(quads)):
-            inter, _ = cv2.intersectConvexConvex(quads[i], quads[j])
-            if inter >= min_overlap * min(areas[i], areas[j]):
-                pairs.append((i, j))
-    return pairs
 
 
 def _similarity(centre: np.ndarray, linear: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -250,15 +239,10 @@ def fit_corrections(centres: np.ndarray, matches: Sequence[tuple[int, int, np.nd
     n = len(centres)
     grid = np.exp(np.linspace(math.log(config.min_scale), math.log(config.max_scale), 61))
     costs = [_shifts(k, n, pairs, config)[1] for k in grid]
-    best = int(np.argmin(costs))
-    lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
-    for _ in range(30):  # golden section inside the grid's best bracket
-        a, b = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
-        if _shifts(a, n, pairs, config)[1] < _shifts(b, n, pairs, config)[1]:
-            hi = b
-        else:
-            lo = a
-    k = (lo + hi) / 2.0
+    best = int(np.argmin(costs))  # then refined inside the grid's best bracket
+    bracket = (grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)])
+    k = float(minimize_scalar(lambda k: _shifts(k, n, pairs, config)[1], bounds=bracket, method="bounded",
+                              options={"xatol": 1e-5}).x)
     return (k, *_shifts(k, n, pairs, config))
 
 
@@ -268,19 +252,28 @@ def _rotation(rad: float) -> np.ndarray:
 
 
 def align_frames(flight: Flight, georefs: Sequence[FrameGeoref], rows: Sequence[TelemetryRow],
-                 config: AlignConfig = AlignConfig(), progress: bool = False) -> Alignment:
+                 config: AlignConfig = AlignConfig(), progress: bool = False,
+                 matches: Sequence[PairMatches] | None = None) -> Alignment:
     """`georefs` (one per row of `rows`, in the same order) with every placed frame corrected so that
-    overlapping frames agree (see the module's docstring); frames that cannot be placed stay as they are."""
+    overlapping frames agree (see the module's docstring); frames that cannot be placed stay as they are.
+    `matches` (their `a` and `b` frame numbers: `Calibration.photo_matches`) spares matching the photos
+    again; without them, frames whose footprints overlap are matched here."""
     w, h = flight.camera.width, flight.camera.height
-    placed = [k for k, g in enumerate(georefs) if g.ok and frame_footprint(g, w, h) is not None]
+    footprints = {k: frame_footprint(g, w, h) for k, g in enumerate(georefs) if g.ok}
+    placed = [k for k, quad in footprints.items() if quad is not None]
+    none = Consistency.of(np.zeros(0))
     if len(placed) < 2:
-        none = Consistency.of(np.zeros(0))
         return Alignment(tuple(georefs), (), 0, 0, none, none)
-    footprints = [frame_footprint(georefs[k], w, h) for k in placed]
-    pairs = overlapping(footprints, config.matching.min_overlap)
-    sub_rows = [rows[k] for k in placed]
-    found: list[PairMatches] = match_frames(flight, sub_rows, pairs, config.matching, progress) if pairs else []
     sub = [georefs[k] for k in placed]
+    if matches is None:
+        pairs = overlapping_quads([footprints[k] for k in placed], config.matching.min_overlap)
+        found = match_frames(flight, [rows[k] for k in placed], pairs, config.matching, progress) if pairs else []
+    else:
+        index = {g.frame: i for i, g in enumerate(sub)}
+        found = [PairMatches(index[m.a], index[m.b], m.uv_a, m.uv_b) for m in matches
+                 if m.a in index and m.b in index]
+    if not found:
+        return Alignment(tuple(georefs), (), 0, 0, none, none)
     ground = [(m.a, m.b, sub[m.a].project(m.uv_a), sub[m.b].project(m.uv_b)) for m in found]
     centres = np.array([g.project(np.array([w / 2.0, h / 2.0])) for g in sub])
     turns, parts = average_turns(len(sub), [(i, j, relative_turn(gi, gj), float(len(gi)))
@@ -289,32 +282,31 @@ def align_frames(flight: Flight, georefs: Sequence[FrameGeoref], rows: Sequence[
         # the part's offset: each cluster of agreeing compasses tried, and the one whose fit meets
         # best kept (GPS steps tell a line flown one way from one flown the other)
         relative = turns[part].copy()
-        best = None
+        costs = {}
         for offset in offset_candidates(relative):
             turns[part] = _wrap(relative + offset)
-            cost = fit_corrections(centres, ground, turns, config)[2]
-            if best is None or cost < best[0]:
-                best = (cost, offset)
-        turns[part] = _wrap(relative + best[1])
+            costs[offset] = fit_corrections(centres, ground, turns, config)[2]
+        turns[part] = _wrap(relative + min(costs, key=costs.get))
     scale, shifts, _ = fit_corrections(centres, ground, turns, config)
     sims = [_similarity(c, scale * _rotation(t), d) for c, t, d in zip(centres, turns, shifts)]
-    aligned = list(georefs)
-    corrections = []
-    for k, g, sim, t, d in zip(placed, sub, sims, turns, shifts):
-        hom = sim @ g.image_to_ground
-        aligned[k] = replace(g, image_to_ground=hom / hom[2, 2])
-        corrections.append(FrameCorrection(g.frame, float(np.hypot(*d)), math.degrees(t), scale))
 
     def misfit(transforms: Sequence[np.ndarray]) -> Consistency:
-        d = [np.linalg.norm(_apply(transforms[i], gi) - _apply(transforms[j], gj), axis=1) for i, j, gi, gj in ground]
-        return Consistency.of(np.concatenate(d) if d else np.zeros(0))
+        d = [np.linalg.norm(apply_homography(transforms[i], gi) - apply_homography(transforms[j], gj), axis=1)
+             for i, j, gi, gj in ground]
+        return Consistency.of(np.concatenate(d))
 
     before, after = misfit([np.eye(3)] * len(sub)), misfit(sims)
     count = sum(len(m.uv_a) for m in found)
     reason = refusal(scale, before, after, config)
     if reason:  # never a worse mosaic than the log's
-        return Alignment(tuple(georefs), (), len(found), count, before, before, reason)
-    return Alignment(tuple(aligned), tuple(corrections), len(found), count, before, after)
+        return Alignment(tuple(georefs), (), len(found), count, before, before, reason=reason)
+    aligned = list(georefs)
+    for k, g, sim in zip(placed, sub, sims):
+        hom = sim @ g.image_to_ground
+        aligned[k] = replace(g, image_to_ground=hom / hom[2, 2])
+    corrections = tuple(FrameCorrection(g.frame, float(np.hypot(*d)), math.degrees(t))
+                        for g, t, d in zip(sub, turns, shifts))
+    return Alignment(tuple(aligned), corrections, len(found), count, before, after, scale)
 
 
 def refusal(scale: float, before: Consistency, after: Consistency, config: AlignConfig) -> str:
@@ -326,7 +318,3 @@ def refusal(scale: float, before: Consistency, after: Consistency, config: Align
     if not after.median_m < before.median_m:
         return f"matched points came out no closer ({before.median_m:.2f} → {after.median_m:.2f} m apart)"
     return ""
-
-
-def _apply(hom: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return pts @ hom[:2, :2].T + hom[:2, 2]

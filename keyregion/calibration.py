@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -188,6 +188,9 @@ class Calibration:
     held_out: dict[str, Figures]
     logged_held_out: Figures
     ground_prior_sigma_m: float
+    photo_matches: tuple[PairMatches, ...] = field(default=(), repr=False, compare=False)
+    """The inlier matches the fit was made from, `a` and `b` as frame numbers: kr-mosaic's alignment
+    fits the frames to each other from the same matches instead of matching the photos again."""
 
     @property
     def reason(self) -> str:
@@ -262,17 +265,27 @@ def is_opposite(heading_a: float, heading_b: float) -> bool:
     return angle_between_deg(heading_a, heading_b) > 90.0
 
 
+def quad_overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of the smaller of two convex ground quadrilaterals (4, 2) that the other one covers."""
+    qa, qb = a.astype(np.float32), b.astype(np.float32)
+    inter, _ = cv2.intersectConvexConvex(qa, qb)
+    return float(inter) / min(cv2.contourArea(qa), cv2.contourArea(qb))
+
+
 def footprint_overlap(camera: Intrinsics, a: Pose, b: Pose) -> float:
-    """Share of the smaller of two ground footprints that the other one covers."""
-    pa, pb = (footprint(camera, p).astype(np.float32) for p in (a, b))
-    inter, _ = cv2.intersectConvexConvex(pa, pb)
-    return float(inter) / min(cv2.contourArea(pa), cv2.contourArea(pb))
+    """Share of the smaller of two camera footprints that the other one covers."""
+    return quad_overlap(footprint(camera, a), footprint(camera, b))
+
+
+def overlapping_quads(quads: Sequence[np.ndarray], min_overlap: float) -> list[tuple[int, int]]:
+    """Every pair (i < j) of ground quadrilaterals that overlap by at least `min_overlap`."""
+    return [(i, j) for i in range(len(quads)) for j in range(i + 1, len(quads))
+            if quad_overlap(quads[i], quads[j]) >= min_overlap]
 
 
 def overlapping_pairs(camera: Intrinsics, poses: Sequence[Pose], min_overlap: float) -> list[tuple[int, int]]:
     """Every pair (i < j) whose footprints overlap by at least `min_overlap`."""
-    return [(i, j) for i in range(len(poses)) for j in range(i + 1, len(poses))
-            if footprint_overlap(camera, poses[i], poses[j]) >= min_overlap]
+    return overlapping_quads([footprint(camera, p) for p in poses], min_overlap)
 
 
 def match_distances(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence[PairMatches]) -> list[np.ndarray]:
@@ -417,7 +430,8 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
                        sum(is_opposite(logged[m.a].heading_deg, logged[m.b].heading_deg) for m in matches),
                        sum(len(m.uv_a) for m in matches), figures(camera, logged, matches),
                        figures(camera, poses, matches), held_out, figures(camera, logged, test_half),
-                       ground_prior_sigma(config, logged))
+                       ground_prior_sigma(config, logged),
+                       tuple(PairMatches(rows[m.a].frame, rows[m.b].frame, m.uv_a, m.uv_b) for m in matches))
 
 
 # -- images → matches ---------------------------------------------------------------------------

@@ -24,9 +24,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..alignment import align_frames
 from ..calibration import CalibrationConfig
 from ..flight import Flight, TruthRow
-from ..alignment import align_frames
 from ..geo import ReferenceMap
 from ..georeference import flight_georeferencer
 from ..localization import build_localizer, locate_flight
@@ -71,7 +71,8 @@ def line_mosaic(flight: Flight, frames: list[int], out: Path,
     summary (the alignment's under "alignment")."""
     lines = Flight.open(sub_flight(flight, frames, out.with_suffix("")))
     georef = flight_georeferencer("telemetry", lines, calibrate=CalibrationConfig())
-    alignment = align_frames(lines, georeference_frames(lines, georef), lines.telemetry)
+    alignment = align_frames(lines, georeference_frames(lines, georef), lines.telemetry,
+                             matches=georef.calibration.photo_matches if georef.calibration else None)
     mosaic = build_mosaic(lines, alignment.georefs, georef.frame, config)
     path = mosaic.write(out, config.jpeg_quality)
     save_png(out.with_suffix(".png"), mosaic.preview())
