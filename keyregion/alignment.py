@@ -8,7 +8,9 @@ logged half a turn off), so the mosaic showed cars and road edges twice, and no 
 against a mosaic of the others.
 
 Here every placed frame gets a ground similarity (a turn and a shift about its footprint
-centre, one scale for the whole flight) on top of its georeference, in two steps:
+centre, one scale for the whole flight) on top of its georeference, from the keypoints matched
+between overlapping photos (self-calibration's, where it ran: `Calibration.photo_matches`), in two
+steps:
 
 1. **Turns**, averaged over the graph of matched pairs: each pair measures how far one frame
    is turned against the other; the turns that agree best with all pairs are found from a
