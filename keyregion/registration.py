@@ -97,7 +97,10 @@ class RegistrarConfig:
     ms, the median error 0.35 -> 0.52 m. On ilkeston's real cross-line check the lock rate stayed
     79 %, the median and p90 errors fell, and 3 of 15 locks against 1 came out past 10 m, on a line
     whose every fix is ~9 m off (docs/BENCHMARKS.md). Cold starts, and kr-map's georeferencing
-    (`georeference.MAPPING_REGISTRAR`), stay at the map's resolution.
+    (`georeference.MAPPING_REGISTRAR`), stay at the map's resolution. An engine whose matching cost
+    grows with the product of the features (`Matcher.track_caps`: LightGlue) caps a tracked frame's
+    features and spends its map cap on the strongest features inside the last footprint grown by
+    the margin (its quadrilateral, not the window's bounding box).
 
     Scales: a tracked frame is resized by the scale its last fix measured (on ilkeston 15 % off
     the barometer's: a height above take-off, a focal length from the 35 mm equivalent); without
@@ -277,9 +280,9 @@ class IndexRegistrar:
         return turns
 
     def _views(self, frame: np.ndarray, scales: list[float], turns: tuple[int, ...],
-               max_mpx: float | None = None) -> list[_View]:
+               max_mpx: float | None = None, max_features: int | None = None) -> list[_View]:
         """The frame's features at each scale (resized to the index level's resolution, or to
-        `max_mpx` megapixels where that is fewer) and each turn."""
+        `max_mpx` megapixels where that is fewer) and each turn, at most `max_features` a turn."""
         h, w = frame.shape[:2]
         views = []
         for scale in scales:
@@ -292,7 +295,7 @@ class IndexRegistrar:
             fx, fy = size[0] / w, size[1] / h
             for deg in self.config.rotations_deg:
                 image, back = turn_image(resized, deg)
-                feats = self.matcher.extract_turned(image, turns)
+                feats = self.matcher.extract_turned(image, turns, max_features)
                 uv = back(feats.keypoints) / np.array([fx, fy])
                 views.append(_View(Features(uv, feats.descriptors, feats.scores, feats.turns + deg), scale, level))
         return views
@@ -352,9 +355,12 @@ class IndexRegistrar:
             scales = [expected * f for f in cfg.gsd_factors]
         else:
             scales = list(cfg.scale_pyramid)
-        budget = cfg.track_max_mpx if isinstance(prior, Registration) and self.matcher.scale_invariant else None
+        tracked = isinstance(prior, Registration)
+        budget = cfg.track_max_mpx if tracked and self.matcher.scale_invariant else None
+        caps = self.matcher.track_caps if tracked else None
         best: Registration | None = None
-        for view in self._views(frame, scales, self.frame_turns(prior), budget):
+        for view in self._views(frame, scales, self.frame_turns(prior), budget,
+                                 caps[0] if caps else None):
             gate = Expected(view.scale if expected is None else expected, heading_deg)
             footprint = self._footprint_radius(view, size)
             track_radius = footprint + cfg.track_margin_px
@@ -367,13 +373,25 @@ class IndexRegistrar:
                 windows = [(prior, footprint + margin)]
             found = None
             for center, radius in windows:
-                found = better(found, self._fit(view, self.index.window(center, radius, view.level), size, mode, gate))
+                window = self.index.window(center, radius, view.level)
+                if caps:
+                    window = window.strongest(caps[1], _in_view(window.features.keypoints, prior, margin))
+                found = better(found, self._fit(view, window, size, mode, gate))
             if prior is None and found.ok:
                 # a sector only had to contain the footprint: re-match on the tracking window
                 window = self.index.window(frame_center(found), track_radius, view.level)
                 found = better(found, self._fit(view, window, size, mode, gate))
             best = better(best, found)
         return replace(best, seconds=time.perf_counter() - start)
+
+
+def _in_view(uv: np.ndarray, reg: Registration, margin_px: float) -> np.ndarray:
+    """Which map pixels (N, 2) a registered frame grown by `margin_px` map pixels sees: its
+    footprint's quadrilateral, not the bounding box (a frame flown diagonally fills half of that)."""
+    w, h = reg.frame_size
+    m = margin_px / reg.scale
+    frame_uv = apply_homography(np.linalg.inv(reg.homography), uv).reshape(-1, 2)
+    return (frame_uv[:, 0] >= -m) & (frame_uv[:, 0] <= w + m) & (frame_uv[:, 1] >= -m) & (frame_uv[:, 1] <= h + m)
 
 
 def _footprint_window(reg: Registration, margin_px: float) -> tuple[np.ndarray, np.ndarray]:

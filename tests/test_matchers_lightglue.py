@@ -20,7 +20,7 @@ KIND = lightglue_module.KINDS["aliked-rot"]
 needs_weights = pytest.mark.skipif(lightglue_module.package_weights(KIND, KIND.matcher) is None,
                                    reason=f"no LightGlue weights: {lightglue_module.LIGHTGLUE_HINT}")
 # full size: the scene is finer than a frame at map scale; one thread: on shared cores two ran several times slower
-FEW = {"top_k": 256, "map_top_k": 384, "resize": 1.0, "threads": 1}
+FEW = {"top_k": 256, "map_top_k": 384, "track_top_k": 128, "track_map_top_k": 256, "resize": 1.0, "threads": 1}
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,7 @@ def test_weights_of_another_network_are_refused_in_one_line(tmp_path):
 @needs_weights
 def test_the_index_fingerprint_follows_features_and_resize_not_query_knobs():
     base = make_matcher("lightglue").fingerprint()
-    assert make_matcher("lightglue", top_k=64, map_top_k=99, filter_threshold=0.5).fingerprint() == base
+    assert make_matcher("lightglue", top_k=64, map_top_k=99, track_top_k=9, filter_threshold=0.5).fingerprint() == base
     assert make_matcher("lightglue", features="aliked").fingerprint() != base
     assert make_matcher("lightglue", resize=1.0).fingerprint() != base
 
@@ -152,5 +152,6 @@ def test_a_turned_frame_of_a_rendered_scene_registers_through_the_index(matcher,
     assert reg.inliers >= 60 and _corner_error(reg, hom) < 2.0
     assert reg.rotation_deg % 360 == pytest.approx(100.0, abs=1.0)
     tracked = registrar.register(frame, reg, 0.9 * MAP_GSD)  # described at the one turn nearest 100 degrees
-    assert tracked.ok and tracked.frame_features <= FEW["top_k"] < reg.frame_features
+    assert tracked.ok and tracked.frame_features <= FEW["track_top_k"] and tracked.map_features <= 256
+    assert reg.frame_features > FEW["top_k"]
     assert _corner_error(tracked, hom) < 2.0

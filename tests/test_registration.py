@@ -138,6 +138,46 @@ def test_a_tracked_frame_is_described_within_the_pixel_budget_by_a_scale_invaria
     assert _corner_error(tracked, hom) < 2.0
 
 
+def test_a_capped_engine_tracks_with_its_caps_on_the_strongest_map_features_its_last_footprint_sees(world, frame):
+    _, _, matcher, index = world
+    image, hom = frame
+    seen = []
+
+    class Capped(SiftMatcher):
+        track_caps = (300, 250)
+
+        def extract(self, img, max_features=None):
+            seen.append(("frame", max_features))
+            return super().extract(img, max_features)
+
+        def match(self, a, b):
+            seen.append(("map", b))
+            return super().match(a, b)
+
+    registrar = IndexRegistrar(index, Capped(matcher.config), RegistrarConfig(track_margin_px=20))
+    cold = registrar.register(image, frame_gsd_m=0.9 * MAP_GSD)
+    seen.clear()
+    tracked = registrar.register(image, cold, 0.9 * MAP_GSD)
+    assert cold.ok and tracked.ok, (cold.reason, tracked.reason)
+    assert _corner_error(tracked, hom) < 2.0
+    assert ("frame", 300) in seen
+    maps = [b for what, b in seen if what == "map"]
+    assert len(maps) == 1 and len(maps[0]) == 250
+    # every map feature lies in the footprint grown by the margin; the 35-degree turn leaves the
+    # bounding box's corners out, and of those inside the strongest are kept
+    m = 20 / cold.scale + 1e-6   # the margin in frame pixels
+    quad = frame_to_map_points(cold, np.array([[-m, -m], [FRAME_W + m, -m], [FRAME_W + m, FRAME_H + m], [-m, FRAME_H + m]]))
+    path = cv2.convexHull(quad.astype(np.float32))
+    assert all(cv2.pointPolygonTest(path, (float(u), float(v)), False) >= 0 for u, v in maps[0].keypoints)
+    footprint = frame_to_map_points(cold, CORNERS)
+    lo, hi = footprint.min(axis=0) - 20, footprint.max(axis=0) + 20   # the window searched
+    in_box = np.all((index.features.keypoints >= lo) & (index.features.keypoints <= hi), axis=1)
+    in_quad = np.array([cv2.pointPolygonTest(path, (float(u), float(v)), False) >= 0
+                        for u, v in index.features.keypoints]) & in_box & (index.levels == tracked.level)
+    assert in_box.sum() > 1.3 * in_quad.sum()
+    assert maps[0].scores.min() >= np.sort(index.features.scores[in_quad])[-250] - 1e-6
+
+
 def test_rotation_sweep_maps_keypoints_back_to_the_frame(world, frame):
     _, _, matcher, index = world
     image, hom = frame

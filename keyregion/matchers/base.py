@@ -224,6 +224,14 @@ class Engine(ABC):
         """Clockwise turns a frame of unknown heading is tried at: none for an invariant engine."""
         return (0,)
 
+    @property
+    def track_caps(self) -> tuple[int, int] | None:
+        """The most features of a tracked frame and of the map it may see, for an engine whose
+        matching cost grows with their product (LightGlue's attention); None: the engine's own caps.
+        Tracking knows where the frame is to within a margin, so fewer features suffice there than
+        at a cold start."""
+        return None
+
 
 class PairMatcher(Engine):
     """A detector-free engine (LoFTR): correspondences of two images at once, no features to

@@ -83,7 +83,12 @@ class LightGlueConfig:
     given correspondences, floor 4 px) with the footprint gate opened to their re-warped images,
     one with kr-locate's gate; 1.0 one. `top_k` caps a frame's keypoints per turn and a map
     window's strongest `map_top_k` are matched (the index keeps more): 512 and 1024 instead of
-    1024 and 2048 locked only 75 % (6.3 m). XFeat with LighterGlue is the fast option: 0.41 s on
+    1024 and 2048 locked only 75 % (6.3 m). A tracked frame is
+    matched with fewer, `track_top_k` against the `track_map_top_k` strongest map features its last
+    fix's footprint (grown by the tracking margin) can see: 448 and 896 tracked a frame of that flight
+    in 0.48 s on two threads against 1.16 s at 1024 and 2048 (ALIKED 0.25 s, LightGlue 0.23 s
+    against 0.87), locking the same 63 of 64 frames, mean error 1.18 m against 0.90 m; 384 and 768
+    locked 61 (1.7 m). XFeat with LighterGlue is the fast option: 0.41 s on
     one core and 0.26 s on two, locking 100 % (2.0 m) with ``clahe=True`` but 81 % (13 m) raw, on
     those 16 frames; over the whole flight from a cold start (kr-locate, 2 threads) it tracked in
     0.36 s a frame but locked 75 % (mean 4.0 m, no wrong lock; raw: 72 %, 4 wrong locks), ALIKED-N16rot
@@ -101,6 +106,8 @@ class LightGlueConfig:
     resize: float = 0.5
     top_k: int = 1024
     map_top_k: int = 2048
+    track_top_k: int = 448
+    track_map_top_k: int = 896
     rotations_deg: tuple[int, ...] = (0, 90, 180, 270)
     depth_confidence: float = 0.95
     width_confidence: float = 0.99
@@ -114,8 +121,9 @@ class LightGlueConfig:
             raise InputError(f"lightglue features {self.features!r} unknown; choose one of {', '.join(KINDS)}")
         if not 0.0 < self.resize <= 1.0:
             raise InputError(f"lightglue resize must be in (0, 1], got {self.resize}")
-        if self.top_k < 1 or self.map_top_k < 1 or self.threads < 0:
-            raise InputError("lightglue top_k and map_top_k must be >= 1 and threads >= 0")
+        if min(self.top_k, self.map_top_k, self.track_top_k, self.track_map_top_k) < 1 or self.threads < 0:
+            raise InputError("lightglue top_k, map_top_k, track_top_k and track_map_top_k must be >= 1 and "
+                             "threads >= 0")
         rotations = tuple(dict.fromkeys(int(r) % 360 for r in self.rotations_deg))
         if not rotations:
             raise InputError("lightglue rotations_deg must name at least one rotation in degrees (0: none)")
@@ -251,7 +259,7 @@ class LightGlueMatcher(Matcher):
     default_preprocess = Preprocess(clahe=False)
     rotation_invariant = False
     query_options: ClassVar[frozenset[str]] = frozenset(
-        {"top_k", "map_top_k", "rotations_deg", "depth_confidence", "width_confidence", "filter_threshold",
+        {"top_k", "map_top_k", "track_top_k", "track_map_top_k", "rotations_deg", "depth_confidence", "width_confidence", "filter_threshold",
          "threads", "weights", "extractor_weights"})
     """`extractor_weights` is left out of the fingerprint as a path: its sha256 stands there instead."""
     config: LightGlueConfig
@@ -280,6 +288,11 @@ class LightGlueMatcher(Matcher):
     @property
     def frame_rotations_deg(self) -> tuple[int, ...]:
         return self.config.rotations_deg
+
+    @property
+    def track_caps(self) -> tuple[int, int]:
+        cfg = self.config
+        return min(cfg.track_top_k, cfg.top_k), min(cfg.track_map_top_k, cfg.map_top_k)
 
     # -- features ---------------------------------------------------------------------------
 
