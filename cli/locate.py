@@ -165,7 +165,8 @@ def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs
                    "descriptors of cars seen in the last frame (--no-focus: every frame whole, every car encoded).")
 @click.option("--init", "init_latlon", callback=_latlon, help="Rough start position LAT,LON (else a global search).")
 @click.option("--no-compass", is_flag=True,
-              help="Ignore the flight's logged heading (a compass not to be trusted): no fit is refused for its turn.")
+              help="Ignore the logged heading, FLIGHT's or the live autopilot's (a compass not to be trusted): no fit is "
+                   "refused for its turn.")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
 @click.option("--mavlink", "mavlink_url", help=f"Stream the estimate over MAVLink 2, e.g. {DEFAULT_URL}.")
@@ -192,8 +193,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
            init_latlon, no_compass, coast_s, mavlink_url, mavlink_profile, mavlink_rate, mavlink_vision, realtime,
            dashboard_path, detector, detections_path, backbone_weights, overwrite, quiet, as_json, live) -> None:
     _flight_or_live(flight_path, live, {"--realtime": realtime, "--level-from-overlaps": level_from_overlaps,
-                                        "--detections": detections_path, "--dashboard": dashboard_path,
-                                        "--no-compass": no_compass})
+                                        "--detections": detections_path, "--dashboard": dashboard_path})
     output = output or Path(f"{Path(flight_path).name if live is None else 'live'}_track.csv")
     outputs = output_set(output)
     if dashboard_path:  # a name no codec writes fails before any frame is processed
@@ -201,8 +201,10 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
         outputs["dashboard"] = dashboard_path
     check_new(outputs.values(), overwrite)
     flight = Flight.open(flight_path) if live is None else None
-    if no_compass:
+    if no_compass and flight:
         flight = flight.without_compass()
+    elif no_compass:
+        live = dataclasses.replace(live, config=dataclasses.replace(live.config, compass=False))
     if level_from_overlaps:
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))
     truth = read_truth(truth_path) if truth_path else None

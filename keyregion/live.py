@@ -60,13 +60,16 @@ class LiveConfig:
     (0.5: a 20 Hz stream may lose a few packets, a stalled link may not). `max_wait_s`: how long
     a frame waits for the sample after its capture time (a slice of the 0.3 s latency budget).
     `history_s`: the telemetry kept (the ring). `first_telemetry_s`: how long to wait for the
-    first sample before the run is refused (no frame is read before it).
+    first sample before the run is refused (no frame is read before it). `compass`: False drops
+    the autopilot's heading from every row, for a compass not to be trusted (`kr-locate
+    --no-compass`, as `Flight.without_compass` does for a flight folder).
     """
 
     max_gap_s: float = 0.5
     max_wait_s: float = 0.15
     history_s: float = 10.0
     first_telemetry_s: float = 10.0
+    compass: bool = True
 
 
 @dataclass(frozen=True)
@@ -360,7 +363,8 @@ class TelemetryListener(_Worker):
             return None, "height at or below the ground"
         roll, pitch, yaw = attitude
         heading = gpi[1] if gpi is not None and not math.isnan(gpi[1]) else yaw
-        return TelemetryRow(frame, time_s, None, None, height[0], heading % 360.0, roll, pitch), None
+        return TelemetryRow(frame, time_s, None, None, height[0], heading % 360.0 if self.config.compass else None,
+                            roll, pitch), None
 
     def _run(self) -> None:
         beat_due = 0.0

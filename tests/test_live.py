@@ -186,6 +186,14 @@ def test_listener_takes_the_attitude_yaw_where_the_autopilot_sends_no_heading():
     assert row.heading_deg == pytest.approx(180.0)
 
 
+def test_listener_without_compass_gives_rows_without_a_heading():
+    listener = TelemetryListener("udpin:127.0.0.1:1", LiveConfig(compass=False), connect=False)
+    _feed(listener, 5.0, 50.0, yaw_deg=170.0)
+    _feed(listener, 5.1, 50.1, yaw_deg=172.0)
+    row, _ = listener.row_at(50.05, 0, 0.0)
+    assert row is not None and row.heading_deg is None and row.alt_m > 0
+
+
 def test_listener_skips_a_frame_without_telemetry_on_both_sides_close_enough():
     listener = TelemetryListener("udpin:127.0.0.1:1", LiveConfig(max_gap_s=0.5), connect=False)
     assert listener.row_at(0.0, 0, 0.0) == (None, "no telemetry yet")
@@ -245,11 +253,13 @@ def test_interpolation_and_unwrapping_are_plain_functions():
 # -- kr-locate --live end to end ---------------------------------------------------------------
 
 
-def test_kr_locate_localizes_a_video_stream_with_live_autopilot_telemetry(live_flight, pipeline_world, tmp_path):
+@pytest.mark.parametrize("compass", [(), ("--no-compass",)], ids=["compass", "no-compass"])
+def test_kr_locate_localizes_a_video_stream_with_live_autopilot_telemetry(compass, live_flight, pipeline_world,
+                                                                          tmp_path):
     (port, out_port), out = free_ports(2), tmp_path / "live.csv"
     with autopilot(live_flight[1], port):
         code, stdout, err = run(kr_locate, live_args(live_flight, pipeline_world, port, out,
-                                                     "--mavlink", f"udpout:127.0.0.1:{out_port}"))
+                                                     "--mavlink", f"udpout:127.0.0.1:{out_port}", *compass))
     assert code == 0, err
     summary, live = summary_of(stdout), summary_of(stdout)["live"]
     assert live["frames_grabbed"] == VIDEO_FRAMES and live["ended"] == "the source ended"

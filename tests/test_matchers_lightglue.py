@@ -155,3 +155,11 @@ def test_a_turned_frame_of_a_rendered_scene_registers_through_the_index(matcher,
     assert tracked.ok and tracked.frame_features <= FEW["track_top_k"] and tracked.map_features <= 256
     assert reg.frame_features > FEW["top_k"]
     assert _corner_error(tracked, hom) < 2.0
+
+
+@needs_weights
+def test_tracking_caps_never_exceed_the_engines_own_and_xfeat_keeps_its_own():
+    assert make_matcher("lightglue").track_caps == (448, 896)
+    assert make_matcher("lightglue", top_k=300, track_map_top_k=5000).track_caps == (300, 2048)
+    if lightglue_module.package_weights(lightglue_module.KINDS["xfeat"], "weights/xfeat.pt") is not None:
+        assert make_matcher("lightglue", features="xfeat").track_caps is None
