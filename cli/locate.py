@@ -203,7 +203,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
     flight = Flight.open(flight_path) if live is None else None
     if no_compass and flight:
         flight = flight.without_compass()
-    elif no_compass:
+    elif no_compass:   # --live: the listener drops the autopilot's heading
         live = dataclasses.replace(live, config=dataclasses.replace(live.config, compass=False))
     if level_from_overlaps:
         flight = dataclasses.replace(flight, telemetry=levelled_rows(flight))

@@ -80,10 +80,7 @@ class MapWindow:
 
     def strongest(self, n: int, keep: np.ndarray) -> MapWindow:
         """The window cut to its `n` strongest features among those `keep` (a mask) selects."""
-        rows = np.flatnonzero(keep)
-        if len(rows) > n:
-            scores = self.features.scores
-            rows = rows[:n] if scores is None else rows[np.argsort(-scores[rows], kind="stable")[:n]]
+        rows = self.features.strongest(np.flatnonzero(keep), n)
         return MapWindow(self.indices[rows], self.features.subset(rows), self.scanned)
 
 

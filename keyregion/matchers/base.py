@@ -62,6 +62,13 @@ class Features:
         scores = None if self.scores is None else self.scores[index]
         return Features(self.keypoints[index], self.descriptors[index], scores, self.turns[index])
 
+    def strongest(self, rows: np.ndarray, n: int) -> np.ndarray:
+        """The `n` strongest of the feature indices `rows` (all where there are no more; without
+        scores, the first `n`)."""
+        if len(rows) <= n:
+            return rows
+        return rows[:n] if self.scores is None else rows[np.argsort(-self.scores[rows], kind="stable")[:n]]
+
     @classmethod
     def empty(cls, dim: int, dtype: np.dtype = np.float32) -> Features:
         return cls(np.zeros((0, 2), np.float32), np.zeros((0, dim), dtype), np.zeros(0, np.float32))
@@ -224,14 +231,6 @@ class Engine(ABC):
         """Clockwise turns a frame of unknown heading is tried at: none for an invariant engine."""
         return (0,)
 
-    @property
-    def track_caps(self) -> tuple[int, int] | None:
-        """The most features of a tracked frame and of the map it may see, for an engine whose
-        matching cost grows with their product (LightGlue's attention); None: the engine's own caps.
-        Tracking knows where the frame is to within a margin, so fewer features suffice there than
-        at a cold start."""
-        return None
-
 
 class PairMatcher(Engine):
     """A detector-free engine (LoFTR): correspondences of two images at once, no features to
@@ -252,6 +251,14 @@ class Matcher(Engine):
 
     query_options: ClassVar[frozenset[str]] = frozenset()
     """Config fields that do not change the features of an indexed map (matching, frame caps)."""
+
+    @property
+    def track_caps(self) -> tuple[int, int] | None:
+        """The most features of a tracked frame and of the map it may see, for an engine whose
+        matching cost grows with their product (LightGlue's attention); None: the engine's own caps.
+        Tracking knows where the frame is to within a margin, so fewer features suffice there than
+        at a cold start."""
+        return None
 
     @abstractmethod
     def extract(self, image: np.ndarray, max_features: int | None = None) -> Features:

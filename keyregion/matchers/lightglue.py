@@ -359,11 +359,7 @@ class LightGlueMatcher(Matcher):
         score highest in sum gives the pairs."""
         if len(a) == 0 or len(b) == 0:
             return np.zeros((0, 2), np.int64)
-        b_rows = np.flatnonzero(b.turns == b.turns.min())
-        if b.scores is not None and len(b_rows) > self.config.map_top_k:
-            b_rows = b_rows[np.argsort(-b.scores[b_rows], kind="stable")[:self.config.map_top_k]]
-        elif len(b_rows) > self.config.map_top_k:
-            b_rows = b_rows[:self.config.map_top_k]
+        b_rows = b.strongest(np.flatnonzero(b.turns == b.turns.min()), self.config.map_top_k)
         b_part = b.subset(b_rows)
         best, best_score = np.zeros((0, 2), np.int64), 0.0
         with _threads(self.config.threads) as torch:
