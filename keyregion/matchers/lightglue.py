@@ -305,6 +305,8 @@ class LightGlueMatcher(Matcher):
 
     def _describe(self, image: np.ndarray, cap: int, torch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """kornia keypoints (pixel centres on integers), descriptors and scores of the working image."""
+        from .aliked import describe as sparse_aliked
+
         chw = image[None] if image.ndim == 2 else np.moveaxis(image, 2, 0)
         x = torch.from_numpy(np.ascontiguousarray(chw)).float().div_(255.0)[None]
         net = self.extractor
@@ -317,8 +319,7 @@ class LightGlueMatcher(Matcher):
                 kp, desc, scores = out.keypoints, out.descriptors, out.detection_scores
             else:
                 net.dkd.top_k = cap  # top-k mode: the cap of this call
-                out = net(x)[0]
-                kp, desc, scores = out.keypoints, out.descriptors, out.keypoint_scores
+                kp, desc, scores = sparse_aliked(net, x)   # kornia's forward without its dense map
         order = torch.argsort(scores, descending=True, stable=True)
         return kp[order].numpy(), desc[order].float().numpy(), scores[order].float().numpy()
 
