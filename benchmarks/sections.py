@@ -676,9 +676,10 @@ def video_speed_section(work: Path) -> list[str]:
             rows.append(row(engine, flight, busy, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
     glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", ()),
             ("lightglue (ALIKED-N16rot), 2 torch threads", ("threads=2",)),
+            ("lightglue (ALIKED-N16rot), 2 torch threads, track_map_top_k=640", ("threads=2", "track_map_top_k=640")),
             ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"))]
     for what, options in glue:
-        features = [o for o in options if not o.startswith("threads=")]   # threads do not change the index
+        features = [o for o in options if not o.startswith(("threads=", "track_"))]   # query options: not the index's
         t = locate(setup / "fp2_300ft", "--mode", "lightglue", "--map", str(ref_map),
                    "--index", str(engine_index(work, ref_map, "lightglue", *features)),
                    *[a for o in options for a in ("--engine-option", o)])
