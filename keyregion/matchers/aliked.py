@@ -22,9 +22,11 @@ the tracked frame above: kornia's forward 0.26-0.30 s, this one 0.12 s; a 640x36
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
-from kornia.feature.aliked.aliked import ALIKED, InputPadder
+from kornia.feature.aliked.aliked import ALIKED, SDDH, InputPadder
 
 
 def describe(net: ALIKED, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -101,7 +103,8 @@ class _SparseMap:
         return F.normalize(torch.cat(parts, dim=1), p=2, dim=1)[inverse]
 
 
-def _descriptors(head, features_at, kp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+def _descriptors(head: SDDH, features_at: Callable[[torch.Tensor], torch.Tensor], kp: torch.Tensor,
+                 size: tuple[int, int]) -> torch.Tensor:
     """kornia's `SDDH.forward` for one image, reading the map through `features_at` (integer pixels
     (M, 2) -> (M, C)): the 3x3 patch that places its 16 sample points, then those points bilinearly
     (zero outside the image, as `grid_sample` pads)."""
@@ -125,8 +128,10 @@ def _descriptors(head, features_at, kp: torch.Tensor, size: tuple[int, int]) -> 
     return F.normalize(sampled.flatten(1) @ head.agg_weights.flatten(0, 1), p=2, dim=1)
 
 
-def _bilinear(features_at, pos: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """The map at sub-pixel points (M, 2), bilinear between its four pixels, zero beyond the image."""
+def _bilinear(features_at: Callable[[torch.Tensor], torch.Tensor], pos: torch.Tensor,
+              size: tuple[int, int]) -> torch.Tensor:
+    """The map at sub-pixel points (M, 2), bilinear between its four pixels, zero beyond the image
+    (a call per corner: one call on all four, each distinct pixel once, was 15 % slower)."""
     w, h = size
     base = pos.floor()
     frac = pos - base
