@@ -88,15 +88,16 @@ class LightGlueConfig:
     1024 and 2048 locked only 75 % (6.3 m). A tracked frame is matched with fewer: `track_top_k`
     against the `track_map_top_k` strongest map features inside its last fix's footprint grown by
     the tracking margin (`Matcher.track_caps`). At 448 and 896 a tracked frame of that flight took
-    0.48 s on two threads against 1.16 s at 1024 and 2048, timed alone (ALIKED 0.25 s, LightGlue
-    0.23 s against 0.87), and 0.57-0.62 s inside kr-locate (its frame reader on the same cores),
-    locking the same 63 of 64 frames at a mean error of 1.18 m against 0.90 m; 384 and 768
-    locked 61 (1.7 m). XFeat with LighterGlue is the fast option and keeps its own caps
+    0.48 s on two threads against 1.16 s at 1024 and 2048, timed alone (kornia's ALIKED 0.25 s,
+    LightGlue 0.23 s against 0.87), locking the same 63 of 64 frames at a mean error of 1.18 m
+    against 0.90 m; 384 and 768 locked 61 (1.7 m). ALIKED without its dense map (`aliked.py`)
+    then took 0.12-0.14 s, and a tracked frame 0.39 s inside kr-locate (was 0.57-0.62 s); 640 map
+    features 0.34 s at 1.25 m. XFeat with LighterGlue is the fast option and keeps its own caps
     when tracking: its features, weaker one by one, locked 70 % with 2 wrong locks at 448 and 896.
     On those 16 frames it took 0.41 s on one core and 0.26 s on two, locking 100 % (2.0 m) with
     ``clahe=True`` but 81 % (13 m) raw; over the whole flight from a cold start (kr-locate, 2
     threads) it tracked in 0.26-0.34 s a frame but locked 81 % (mean 3.6 m, no wrong lock),
-    ALIKED-N16rot 98 % (1.18 m) in 0.57 s (0.91 s on the loop's one thread) — docs/BENCHMARKS.md,
+    ALIKED-N16rot 98 % (1.18 m) in 0.39 s (0.59 s on the loop's one thread) — docs/BENCHMARKS.md,
     video speed.
 
     `depth_confidence` and `width_confidence` are LightGlue's early stop and point pruning (-1:
