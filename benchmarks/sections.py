@@ -643,6 +643,8 @@ def video_rate_flight(setup: Path, out: Path, name: str = "fp2_300ft", fps: floa
 def video_speed_section(work: Path) -> list[str]:
     """kr-locate at the frame rate of a video (5 frames/s: 1.6 m between frames) beside the benchmark's
     1 frame/s, against the default (VGG-11) dictionary and a DISK one; LightGlue's options and threads."""
+    from keyregion.matchers import LightGlueMatcher
+
     setup, steps, rows = paper_setup(work), Steps(), []
     ref_map = setup / "world" / "map.tif"
     index = engine_index(work, ref_map, "sift")
@@ -679,7 +681,7 @@ def video_speed_section(work: Path) -> list[str]:
             ("lightglue (ALIKED-N16rot), 2 torch threads, track_map_top_k=640", ("threads=2", "track_map_top_k=640")),
             ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"))]
     for what, options in glue:
-        features = [o for o in options if not o.startswith(("threads=", "track_"))]   # query options: not the index's
+        features = [o for o in options if o.split("=")[0] not in LightGlueMatcher.query_options]   # the index's
         t = locate(setup / "fp2_300ft", "--mode", "lightglue", "--map", str(ref_map),
                    "--index", str(engine_index(work, ref_map, "lightglue", *features)),
                    *[a for o in options for a in ("--engine-option", o)])

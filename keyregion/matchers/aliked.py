@@ -45,7 +45,8 @@ def describe(net: ALIKED, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     if len(keypoints[0]) == 0:   # a blank image
         return keypoints[0], torch.zeros((0, head.sf_conv.out_channels)), scores[0]
     wh = torch.tensor([w - 1, h - 1], dtype=torch.float32)
-    offset = (padder._pad[0], padder._pad[2])
+    full_h, full_w = levels[0].shape[-2:]
+    offset = ((full_w - w) // 2, (full_h - h) // 2)   # the padder's left and top: half of each side's padding
     head_px = (keypoints[0] / 2 + 0.5) * wh   # the pixels as SDDH computes them; forward's differ by rounding
     descriptors = _descriptors(head, _SparseMap(levels, offset), head_px, (w, h))
     return wh * (keypoints[0] + 1) / 2.0, descriptors, scores[0]
