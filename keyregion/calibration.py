@@ -11,7 +11,9 @@ must project to one ground point from both. So
 2. each pair is matched with a keypoint engine chosen by name (SIFT by default, which is
    rotation-invariant: a southbound photo is turned 180° to a northbound one; an engine that
    is not describes each photo at its `frame_rotations_deg`), and a seeded RANSAC homography;
-3. with the GPS positions held fixed, the attitudes are refined by robust least squares on
+3. a flight line whose logged heading is half a turn off what its photos show is turned round
+   (`turned_lines`: no prior toward the log could undo that);
+4. with the GPS positions held fixed, the attitudes are refined by robust least squares on
    the ground distance between the two projections of every inlier, with a weak prior
    toward the logged heading and attitude, plus one global ground-height offset (the
    take-off point is not the ground level; for a nadir camera this is the same unknown as
@@ -57,6 +59,7 @@ from .robust import fit_homography
 MODELS = ("frame", "line")
 MAX_SCALE_CHANGE = 0.2  # of the logged height: beyond it a fit is not used, see `Calibration.reason`
 GPS_NOISE_M = 1.0  # logged poses that agree to better than this (held-out median) are left as they are
+TURN_GAIN = 0.5  # a flight line's logged heading is turned round only where that halves the matches' disagreement
 HORIZON_PENALTY_M = 1e6  # every residual of a trial pose that sees a matched point above the horizon
 
 
@@ -188,6 +191,9 @@ class Calibration:
     held_out: dict[str, Figures]
     logged_held_out: Figures
     ground_prior_sigma_m: float
+    turned_frames: tuple[int, ...] = ()
+    """Frames of the flight lines whose logged heading was half a turn off what their photos show
+    (`turned_lines`): the fit started from their heading turned round."""
     photo_matches: tuple[PairMatches, ...] = field(default=(), repr=False, compare=False)
     """The inlier matches the fit was made from, `a` and `b` as frame numbers: kr-mosaic's alignment
     fits the frames to each other from the same matches instead of matching the photos again."""
@@ -230,9 +236,12 @@ class Calibration:
 
     @property
     def warnings(self) -> list[str]:
-        """The one line kr-map warns with when the fit is not used."""
+        """What kr-map warns of: a logged heading turned round, a fit not used."""
+        turned = [f"frames {_ranges(self.turned_frames)}: the logged heading is half a turn off what the photos "
+                  "show (a line flown backwards, or a log written the wrong way round); self-calibration turned it "
+                  "round"] if self.turned_frames and self.used else []
         if self.used:
-            return []
+            return turned
         return [f"self-calibration not used, the logged poses are (as with --no-self-calibrate): {self.reason}"]
 
     def summary(self) -> dict:
@@ -244,7 +253,8 @@ class Calibration:
                 "ground_offset_m": round(self.ground_offset_m, 2),
                 "ground_offset_sigma_m": round(self.ground_offset_sigma_m, 3),
                 "ground_prior_sigma_m": round(self.ground_prior_sigma_m, 2),
-                "focal_scale": round(self.focal_scale, 3), "before": fig(self.before), "after": fig(self.after),
+                "focal_scale": round(self.focal_scale, 3), "turned_frames": list(self.turned_frames),
+                "before": fig(self.before), "after": fig(self.after),
                 "held_out": {k: fig(v) for k, v in self.held_out.items()},
                 "logged_held_out": fig(self.logged_held_out)}
 
@@ -294,10 +304,14 @@ def match_distances(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence
                            axis=1) for m in matches]
 
 
-def figures(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence[PairMatches]) -> Figures:
-    """The consistency figures of `poses`, split by opposite / same-direction pairs."""
+def figures(camera: Intrinsics, poses: Sequence[Pose], matches: Sequence[PairMatches],
+            sides: Sequence[Pose] | None = None) -> Figures:
+    """The consistency figures of `poses`, split by opposite / same-direction pairs (by the
+    headings of `sides`, default `poses`: which pairs were flown opposite ways does not change
+    with the poses scored)."""
     dist = match_distances(camera, poses, matches)
-    opposite = [is_opposite(poses[m.a].heading_deg, poses[m.b].heading_deg) for m in matches]
+    sides = poses if sides is None else sides
+    opposite = [is_opposite(sides[m.a].heading_deg, sides[m.b].heading_deg) for m in matches]
     pick = lambda want: np.concatenate([d for d, o in zip(dist, opposite) if o == want] or [np.zeros(0)])
     return Figures(Consistency.of(pick(True)), Consistency.of(pick(False)))
 
@@ -396,6 +410,52 @@ def fit_attitudes(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray,
     return layout.poses(fit.x, logged), float(fit.x[-1]), float(math.sqrt(max(cov[-1, -1], 0.0)))
 
 
+def _ranges(frames: Sequence[int]) -> str:
+    """Frame numbers as runs: 6-11, 14."""
+    runs: list[list[int]] = []
+    for f in sorted(frames):
+        if runs and f == runs[-1][-1] + 1:
+            runs[-1].append(f)
+        else:
+            runs.append([f])
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
+
+
+def turned_round(poses: Sequence[Pose], lines: np.ndarray, turned: Sequence[int]) -> list[Pose]:
+    """The poses with the heading of every frame of the `turned` lines turned by half a turn."""
+    return [replace(p, heading_deg=(p.heading_deg + 180.0) % 360.0) if lines[k] in turned else p
+            for k, p in enumerate(poses)]
+
+
+def turned_lines(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray,
+                 matches: Sequence[PairMatches]) -> list[int]:
+    """The flight lines whose logged heading is half a turn off what their photos show.
+
+    A drone flown backwards down a line, or a log that writes the airframe's yaw where the camera
+    faced the other way (brighton-beach line 2: its XMP says south-west, its photos are oriented
+    like the north-east lines'), puts every photo of the line upside down about its GPS point:
+    ~30 m of disagreement that the fit's heading prior (and bounds) cannot undo. Turning such a
+    line round brings the projections together at once; so, greedily, the line whose turn most
+    lowers the median disagreement of all matches is turned while that at least halves it
+    (`TURN_GAIN`). A line that is right only ever gets worse turned: its own photos then
+    disagree by twice their baselines.
+    """
+    def disagreement(turned: Sequence[int]) -> float:
+        return float(np.median(np.concatenate(match_distances(camera, turned_round(logged, lines, turned), matches))))
+
+    matched = sorted({int(lines[k]) for m in matches for k in (m.a, m.b)})
+    turned: list[int] = []
+    best = disagreement(turned)
+    while len(turned) < len(matched) - 1:   # all of them turned is the log again, upside down
+        trials = {line: disagreement([*turned, line]) for line in matched if line not in turned}
+        line = min(trials, key=trials.get)
+        if not trials[line] < TURN_GAIN * best:
+            break
+        turned.append(line)
+        best = trials[line]
+    return sorted(turned)
+
+
 def _halves(matches: Sequence[PairMatches]) -> tuple[list[PairMatches], list[PairMatches]]:
     """Every pair's inliers split alternately: one half to fit, the other to score."""
     return [m.subset(slice(0, None, 2)) for m in matches], [m.subset(slice(1, None, 2)) for m in matches]
@@ -411,11 +471,13 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
     if not matches:
         raise InputError("self-calibration needs at least one pair of overlapping, matched frames")
     lines = flight_lines([p.heading_deg for p in logged])
+    turned = turned_lines(camera, logged, lines, matches)
+    start = turned_round(logged, lines, turned)
     fit_half, test_half = _halves(matches)
-    held_out = {model: figures(camera, fit_attitudes(camera, logged, lines, fit_half, model, config)[0], test_half)
-                for model in config.models}
+    held_out = {model: figures(camera, fit_attitudes(camera, start, lines, fit_half, model, config)[0], test_half,
+                               start) for model in config.models}
     model = min(config.models, key=lambda m: figure_of_merit(held_out[m]))
-    poses, offset, sigma = fit_attitudes(camera, logged, lines, matches, model, config)
+    poses, offset, sigma = fit_attitudes(camera, start, lines, matches, model, config)
     before_d, after_d = match_distances(camera, logged, matches), match_distances(camera, poses, matches)
     frames = []
     for k, p in enumerate(poses):
@@ -427,10 +489,11 @@ def calibrate_matches(camera: Intrinsics, rows: Sequence[TelemetryRow], logged: 
                                     sum(len(matches[i].uv_a) for i in mine), med(before_d), med(after_d)))
     alt = float(np.median([p.height_m for p in logged]))
     return Calibration(model, tuple(frames), offset, sigma, (alt - offset) / alt, len(matches),
-                       sum(is_opposite(logged[m.a].heading_deg, logged[m.b].heading_deg) for m in matches),
-                       sum(len(m.uv_a) for m in matches), figures(camera, logged, matches),
-                       figures(camera, poses, matches), held_out, figures(camera, logged, test_half),
-                       ground_prior_sigma(config, logged),
+                       sum(is_opposite(start[m.a].heading_deg, start[m.b].heading_deg) for m in matches),
+                       sum(len(m.uv_a) for m in matches), figures(camera, logged, matches, start),
+                       figures(camera, poses, matches, start), held_out, figures(camera, logged, test_half, start),
+                       ground_prior_sigma(config, logged), tuple(rows[k].frame for k in range(len(rows))
+                                                                 if lines[k] in turned),
                        tuple(PairMatches(rows[m.a].frame, rows[m.b].frame, m.uv_a, m.uv_b) for m in matches))
 
 

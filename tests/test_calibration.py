@@ -196,6 +196,21 @@ def test_a_fit_no_better_than_the_log_on_held_out_matches_is_not_used(synthetic)
     assert worse.apply(_rows(synthetic[1])[2]) == _rows(synthetic[1])[2]
 
 
+def test_a_line_logged_half_a_turn_off_its_photos_is_turned_round(synthetic):
+    """brighton-beach line 2: the drone flew the return line backwards, its camera facing the way
+    the outbound line's did, while the log says it faced the way it flew."""
+    truth, log = _truth_and_log()
+    truth = [replace(t, heading_deg=t.heading_deg - 180.0) if k >= 4 else t for k, t in enumerate(truth)]
+    cal = calibrate_matches(CAMERA, _rows(log), log, _matches(truth, log))
+    assert cal.turned_frames == (4, 5, 6, 7) and cal.used
+    assert cal.before.within.median_m > 20.0 and cal.after.within.median_m < 0.3
+    assert "frames 4-7: the logged heading is half a turn off" in cal.warnings[0]
+    assert cal.summary()["turned_frames"] == [4, 5, 6, 7]
+    for f in cal.frames:
+        assert (f.heading_deg - truth[f.frame].heading_deg + 180) % 360 - 180 == pytest.approx(0.0, abs=1.0)
+    assert synthetic[3].turned_frames == () and synthetic[3].warnings == []  # lines flown as logged stay
+
+
 def test_self_calibration_is_deterministic(synthetic):
     _, log, matches, cal = synthetic
     again = calibrate_matches(CAMERA, _rows(log), log, matches)
