@@ -21,8 +21,8 @@ from keyregion.flight import Flight, read_truth
 from keyregion.geo import ReferenceMap
 from keyregion.live import LiveConfig, LiveInput, LiveSpec
 from keyregion.localization import (FUSED, KEY_REGION, ChainConfig, FocusConfig, LocateConfig, build_localizer,
-                                    default_mode, keypoint_engine, locate_flight, locate_frames, localizer_modes,
-                                    stage_seconds)
+                                    compass_warnings, default_mode, keypoint_engine, locate_flight, locate_frames,
+                                    localizer_modes, stage_seconds)
 from keyregion.matchers import parse_engine_options
 from keyregion.mavlink import DEFAULT_URL, PROFILES, MavlinkBridge, MavlinkConfig, Pacer, parse_url
 from keyregion.odometry import VisualOdometry
@@ -277,7 +277,7 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
     summary = {**track_summary(points), "mode": mode, "seconds": round(seconds, 2),
                "fps": round(len(points) / seconds, 3) if seconds else 0.0,
                "stage_seconds": stage_seconds(results), **{k: str(v) for k, v in paths.items()},
-               "warnings": localizer.warnings}
+               "warnings": [*localizer.warnings, *compass_warnings(results)]}
     lines = [f"{summary['locked_frames']}/{summary['frames']} frames locked ({summary['lock_rate']:.0%}) "
              f"at {summary['fps']} frames/s → {output}"]
     if "mean_error_m" in summary:

@@ -72,7 +72,11 @@ def mosaic_command(flight_path, output, gsd_m, georef, map_path, engine, index_p
     summary = {**mosaic.summary(), "georef": georef, "output": str(output),
                "seconds": round(time.perf_counter() - start, 2), **({"png": str(png)} if png else {}),
                **({"alignment": alignment.summary()} if alignment else {})}
-    lines = [calibration_line(georeferencer.calibration)] if calibrate is not None else []
+    calibration = georeferencer.calibration
+    if calibrate is not None:
+        summary["self_calibration"] = calibration.summary() if calibration else {"pairs": 0}
+        summary["warnings"] = calibration.warnings if calibration else []
+    lines = [calibration_line(calibration)] if calibrate is not None else []
     lines += [alignment.line()] if alignment else []
     report(summary, as_json, [*lines,
         f"{summary['placed_frames']}/{summary['frames']} frames placed ({georef}) → {summary['width']}×"

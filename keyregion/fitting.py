@@ -27,8 +27,10 @@ class Registration:
     """One frame's registration. `homography` maps frame pixels to map pixels (None unless
     ok); `scale` is map px per frame px and `rotation_deg` the direction of the frame's +u axis
     in the map, clockwise (on a north-up map with a nadir camera it is the heading); `model`
-    says what was fitted ("similarity" when too few inliers pinned a homography) and
-    `coverage` the share of the frame spanned by the inliers."""
+    says what was fitted ("similarity" when too few inliers pinned a homography),
+    `coverage` the share of the frame spanned by the inliers, and `compass_off_deg` how far the
+    rotation is from the compass for a fit that passed every other check (NaN: no compass, or
+    another check refused it), so a fit the compass alone refused can be told apart."""
 
     ok: bool
     reason: str = ""
@@ -46,6 +48,7 @@ class Registration:
     level: int = 0
     model: str = "homography"
     coverage: float = 0.0
+    compass_off_deg: float = math.nan
 
 
 def frame_to_map_points(reg: Registration, uv: np.ndarray | tuple[float, float]) -> np.ndarray:
@@ -120,6 +123,8 @@ class HomographyFitter:
         base.update(reprojection_rmse_px=float(np.sqrt(np.mean(err[inl] ** 2))), scale=scale, rotation_deg=rotation,
                     coverage=float(cv2.contourArea(hull)) / (w * h))
         reason = gate_problem(hom, Registration(False, **base), expected, self.config)
+        if expected.rotation_deg is not None and reason in ("", compass_problem(rotation, expected, self.config)):
+            base["compass_off_deg"] = angle_between_deg(rotation, expected.rotation_deg)
         return Registration(not reason, reason, None if reason else hom, **base)
 
 
@@ -170,11 +175,16 @@ def gate_problem(hom: np.ndarray, reg: Registration, expected: Expected, config:
     reason = footprint_problem(hom, reg.frame_size, expected.scale, scale_tolerance=cfg.scale_tolerance,
                                max_aspect_change=cfg.max_aspect_change,
                                max_corner_deviation_deg=cfg.max_corner_deviation_deg)
-    if reason or expected.rotation_deg is None or cfg.max_heading_error_deg is None:
-        return reason
-    off = angle_between_deg(reg.rotation_deg, expected.rotation_deg)
-    if off > cfg.max_heading_error_deg:
-        return f"heading {reg.rotation_deg:.0f} deg disagrees with the compass's {expected.rotation_deg:.0f} deg"
+    return reason or compass_problem(reg.rotation_deg, expected, cfg)
+
+
+def compass_problem(rotation_deg: float, expected: Expected, config: RegistrarConfig) -> str:
+    """Why a registration's rotation cannot be the frame's under the compass ('' if it can, or
+    without a compass): more than `max_heading_error_deg` apart."""
+    if expected.rotation_deg is None or config.max_heading_error_deg is None:
+        return ""
+    if angle_between_deg(rotation_deg, expected.rotation_deg) > config.max_heading_error_deg:
+        return f"heading {rotation_deg:.0f} deg disagrees with the compass's {expected.rotation_deg:.0f} deg"
     return ""
 
 
@@ -209,5 +219,5 @@ def footprint_problem(hom: np.ndarray, frame_size: tuple[int, int], expected_sca
     return ""
 
 
-__all__ = ["Expected", "HomographyFitter", "Registration", "better", "footprint_problem", "frame_center",
-           "frame_to_map_points", "gate_problem", "jacobian_at", "similarity_at"]
+__all__ = ["Expected", "HomographyFitter", "Registration", "better", "compass_problem", "footprint_problem",
+           "frame_center", "frame_to_map_points", "gate_problem", "jacobian_at", "similarity_at"]

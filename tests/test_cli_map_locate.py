@@ -342,4 +342,7 @@ def test_kr_locate_no_compass_localizes_a_flight_whose_logged_heading_is_half_a_
     code, out, err = run(kr_locate, [locate_flight_folder, *argv[1:], "-o", tmp_path / "right.csv"])
     right = summary_of(out)  # the same flight with its compass right
     assert trusted["lock_rate"] < 0.2 and ignored["lock_rate"] >= max(0.8 * right["lock_rate"], 0.4)
+    # the refused frames fitted half a turn from the log: kr-locate says so, and what to do
+    assert any("half a turn from the logged heading" in w and "--no-compass" in w for w in trusted["warnings"])
+    assert not any("half a turn" in w for w in ignored["warnings"] + right["warnings"])
     assert ignored["median_error_m"] < right["median_error_m"] + 1.0

@@ -17,7 +17,7 @@ from keyregion.dictionary import DetectionRecord, Identity, IdentityDictionary, 
 from keyregion.encoders import OmniModeler
 from keyregion.errors import InputError
 from keyregion.flight import Flight, TelemetryRow, read_truth
-from keyregion.geo import LocalFrame, ReferenceMap
+from keyregion.geo import LocalFrame, ReferenceMap, angle_between_deg
 from keyregion.localization import (INIT_SIGMA_M, ChainConfig, FallbackLocalizer, Fix, IdentityIndex, KeypointLocalizer,
                                     KeyRegionLocalizer, LocateConfig, Match, Prior, build_localizer, choose_pose,
                                     locate_flight, predicted_ground, rectified_offsets, solve_ground_pose,
@@ -233,6 +233,9 @@ def test_a_heading_the_compass_disagrees_with_is_refused_unless_the_prior_is_off
     matches = synthetic_matches(TRUE_POSE, 6)
     fix = pose(matches, logged(TRUE_POSE, heading_deg=130.0), 6)
     assert not fix.ok and "compass" in fix.reason
+    assert fix.compass_off_deg == pytest.approx(angle_between_deg(130.0, TRUE_POSE.heading_deg), abs=1.0)
+    barometer = pose(matches, logged(TRUE_POSE, heading_deg=130.0, alt_m=200.0), 6)
+    assert "barometer" in barometer.reason and math.isnan(barometer.compass_off_deg)  # not the compass alone
     assert pose(matches, logged(TRUE_POSE, heading_deg=130.0), 6, LocateConfig(heading_tolerance_deg=None)).ok
     assert pose(matches, logged(TRUE_POSE, heading_deg=None), 6).ok
 

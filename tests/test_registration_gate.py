@@ -93,8 +93,11 @@ def test_a_frame_matched_against_the_wrong_copy_of_its_scene_is_refused_by_the_c
     assert unchecked.ok and np.allclose(frame_center(unchecked), wrong_copy, atol=1.0)  # a wrong lock without a compass
     refused = registrar.register(frame, wrong_copy, 0.9 * MAP_GSD, heading_deg=20.0)
     assert not refused.ok and "compass" in refused.reason and refused.homography is None
+    assert refused.compass_off_deg == pytest.approx(180.0, abs=2.0)  # refused by the compass alone, half a turn off
+    assert math.isnan(unchecked.compass_off_deg)                        # no compass, nothing to be off
     cold = registrar.register(frame, None, 0.9 * MAP_GSD, heading_deg=20.0)  # the whole map: the right copy wins
     assert cold.ok and np.allclose(frame_center(cold), truth, atol=1.0), cold.reason
+    assert cold.compass_off_deg < 2.0
 
 
 class _Spy:

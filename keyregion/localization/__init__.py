@@ -15,11 +15,11 @@ from .focus import FocusConfig
 from .factory import FUSED, KEY_REGION, build_localizer, default_mode, keypoint_engine, localizer_modes
 from .identities import IdentityIndex, Match
 from .localizers import FallbackLocalizer, KeypointLocalizer, KeyRegionLocalizer, Localizer, Prior
-from .loop import INIT_SIGMA_M, FrameResult, locate_flight, locate_frames, stage_seconds
+from .loop import INIT_SIGMA_M, FrameResult, compass_warnings, locate_flight, locate_frames, stage_seconds
 from .pose import Fix, choose_pose, level_pose, predicted_ground, rectified_offsets, solve_ground_pose, tilted_pose
 
 __all__ = ["FUSED", "INIT_SIGMA_M", "KEY_REGION", "ChainConfig", "FallbackLocalizer", "FocusConfig", "Fix",
            "FrameChain", "FrameResult", "IdentityIndex", "KeyRegionLocalizer", "KeypointLocalizer", "LocateConfig",
-           "Localizer", "Match", "Prior", "build_localizer", "choose_pose", "default_mode", "keypoint_engine",
-           "level_pose", "locate_flight", "locate_frames", "localizer_modes", "predicted_ground", "rectified_offsets",
-           "solve_ground_pose", "stage_seconds", "tilted_pose"]
+           "Localizer", "Match", "Prior", "build_localizer", "choose_pose", "compass_warnings", "default_mode",
+           "keypoint_engine", "level_pose", "locate_flight", "locate_frames", "localizer_modes", "predicted_ground",
+           "rectified_offsets", "solve_ground_pose", "stage_seconds", "tilted_pose"]

@@ -285,7 +285,7 @@ class KeypointLocalizer:
         reg = self.tracker(image, gsd, hint, row.heading_deg)
         clock.lap("register")
         if not reg.ok:
-            return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers)
+            return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers, compass_off_deg=reg.compass_off_deg)
         cam = camera_position(reg, self.camera, self.ref_map)
         reason = pose_problem(cam, self.tracker.registrar.config, row.roll_deg, row.pitch_deg)
         if reason:

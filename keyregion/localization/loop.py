@@ -33,6 +33,9 @@ if TYPE_CHECKING:
 INIT_SIGMA_M = 50.0
 """1-sigma of a rough start position a person gives (`--init`): a guess from a map, not a fix."""
 
+TURNED_COMPASS_FRAMES = 3
+"""Frames whose only fit the compass refused half a turn away before kr-locate says the log may be turned round."""
+
 Detections = Callable[..., list[Detection]]
 """Frame file name, pixels and (where the source has `slicing`) a window → that frame's detections."""
 
@@ -155,6 +158,19 @@ def _attempt(localizer: Localizer, detections: Detections | None, name: str, ima
         dets = detections(name, image) if window is None else detections(name, image, window)
     seconds["detect"] = time.perf_counter() - start
     return localizer.locate(image, dets, row, prior, seconds), dets
+
+
+def compass_warnings(results: Sequence[FrameResult]) -> list[str]:
+    """The line kr-locate warns with where, on `TURNED_COMPASS_FRAMES` frames or more, the compass alone
+    refused a fit half a turn (within 30°) from it. That is what a heading logged the wrong way round
+    looks like (brighton-beach's reverse line: its XMP says south-west, its photos face north-east);
+    the compass keeps guarding (a symmetric scene can fit turned round too), the user decides."""
+    turned = [r.point.frame for r in results if r.fix.compass_off_deg > 150.0]
+    if len(turned) < TURNED_COMPASS_FRAMES:
+        return []
+    return [f"{len(turned)} frames (from frame {turned[0]}) fitted the map half a turn from the logged heading and "
+            "were refused for it: if the log's heading is wrong (a line flown backwards, a camera facing back), "
+            "localize with --no-compass"]
 
 
 def stage_seconds(results: Sequence[FrameResult]) -> dict[str, float]:

@@ -49,7 +49,9 @@ class Fix:
     `strength` grows with inliers and falls with the residual; `sigma_m` is the 1-sigma the
     Kalman filter takes as measurement noise; a `trusted` fix passes the filter's gate.
     `pose_matches` and `footprint_en` (the frame's corners on the ground) say what the fix was
-    made from and what it saw, in a few numbers, for whoever draws it."""
+    made from and what it saw, in a few numbers, for whoever draws it. `compass_off_deg`, on a
+    frame with no fix, is how far from the compass a fit was that the compass alone refused
+    (NaN where none was): half a turn, frame after frame, is a log turned round (`loop.compass_warnings`)."""
 
     ok: bool
     reason: str = ""
@@ -67,6 +69,7 @@ class Fix:
     trusted: bool = False
     pose_matches: tuple[PoseMatch, ...] = ()
     footprint_en: tuple[tuple[float, float], ...] = ()
+    compass_off_deg: float = math.nan
 
 
 def rectified_offsets(camera: Intrinsics, uv: np.ndarray, roll_deg: float, pitch_deg: float) -> np.ndarray:
@@ -159,7 +162,8 @@ def level_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: Tele
     heading = (-math.degrees(math.atan2(model[1, 0], model[0, 0]))) % 360.0
     problem = implausible(scale, heading, row, int(inliers.sum()), config)
     if problem:
-        return Fix(False, problem, inliers=int(inliers.sum()))
+        return Fix(False, problem, inliers=int(inliers.sum()),
+                   compass_off_deg=compass_refusal(scale, heading, row, int(inliers.sum()), config))
     pred = offsets[inliers] @ model[:, :2].T + model[:, 2]
     residual = float(np.sqrt(np.mean(np.sum((pred - ground[inliers]) ** 2, axis=1))))
     return Fix(True, "", float(model[0, 2]), float(model[1, 2]), scale, heading, inliers=int(inliers.sum()),
@@ -195,6 +199,16 @@ def tilted_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: Tel
     return Fix(True, "", float(centre[0]), float(centre[1]), float(centre[2]), heading,
                inliers=int(inliers.sum()), residual_m=px * centre[2] / camera.fx, model="pnp",
                pose_matches=_pose_matches(uv, ground, inliers))
+
+
+def compass_refusal(height_m: float, heading_deg: float, row: TelemetryRow, inliers: int,
+                    config: LocateConfig = LocateConfig()) -> float:
+    """How far `heading_deg` is from the compass where that alone makes a fit `implausible` (NaN otherwise)."""
+    if row.heading_deg is None or config.heading_tolerance_deg is None \
+            or implausible(height_m, heading_deg, replace(row, heading_deg=None), inliers, config):
+        return math.nan
+    off = angle_between_deg(heading_deg, row.heading_deg)
+    return off if off > config.heading_tolerance_deg else math.nan
 
 
 def implausible(height_m: float, heading_deg: float, row: TelemetryRow, inliers: int,
