@@ -440,19 +440,30 @@ def turned_lines(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray,
     (`TURN_GAIN`). A line that is right only ever gets worse turned: its own photos then
     disagree by twice their baselines.
     """
-    def disagreement(turned: Sequence[int]) -> float:
-        return float(np.median(np.concatenate(match_distances(camera, turned_round(logged, lines, turned), matches))))
+    current = match_distances(camera, logged, matches)
 
+    def with_turned(turned: Sequence[int]) -> list[np.ndarray]:
+        """Every pair's distances with `turned` lines turned round: the pairs the last of them touches are
+        projected again, the others' are `current`'s (a 30-line survey would otherwise project every match
+        30 times a step)."""
+        poses = turned_round(logged, lines, turned)
+        touched = [i for i, m in enumerate(matches) if lines[m.a] == turned[-1] or lines[m.b] == turned[-1]]
+        out = list(current)
+        for i, d in zip(touched, match_distances(camera, poses, [matches[i] for i in touched])):
+            out[i] = d
+        return out
+
+    median = lambda distances: float(np.median(np.concatenate(distances)))
     matched = sorted({int(lines[k]) for m in matches for k in (m.a, m.b)})
     turned: list[int] = []
-    best = disagreement(turned)
+    best = median(current)
     while len(turned) < len(matched) - 1:   # all of them turned is the log again, upside down
-        trials = {line: disagreement([*turned, line]) for line in matched if line not in turned}
-        line = min(trials, key=trials.get)
-        if not trials[line] < TURN_GAIN * best:
+        trials = {line: with_turned([*turned, line]) for line in matched if line not in turned}
+        line = min(trials, key=lambda t: median(trials[t]))
+        if not median(trials[line]) < TURN_GAIN * best:
             break
         turned.append(line)
-        best = trials[line]
+        current, best = trials[line], median(trials[line])
     return sorted(turned)
 
 
