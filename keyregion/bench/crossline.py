@@ -54,8 +54,8 @@ DEFAULT_ENGINES = ("sift", "sift --track-mpx 0", "xfeat", "lightglue")
 class Offsets:
     """A track's errors split along and across the way its truth travels: per positioned frame
     (m; + ahead of the truth, + right of it), with the truth's median speed (m/s). An error that is
-    all along-track, ahead, and grows with the speed is the GPS fix's age at the exposure, not the
-    localizer's."""
+    all along-track, ahead, and grows with the speed is most likely the GPS fix's age at the
+    exposure, not the localizer's."""
 
     along_m: tuple[float, ...] = ()
     across_m: tuple[float, ...] = ()
@@ -223,9 +223,10 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
                 "the frames with a position (lock or coast); a wrong lock is a locked frame more than "
                 f"{WRONG_LOCK_M:g} m off. Along- and across-track: the median of each frame's error split along and "
                 "across the way its truth travels (from the GPS before it to the GPS after it), and the truth's "
-                "median speed; an error that is all along-track, ahead, and grows with the speed is the age of the "
-                "GPS fix at the exposure, which no localizer can remove. s / frame: wall time of the localization loop over the line's frames on "
-                "this machine (shared, so an upper bound), the map index built before it and timed apart.")
+                "median speed; an error that is all along-track, ahead, and grows with the speed is most likely the "
+                "age of the GPS fix at the exposure, which no localizer can remove. s / frame: wall time of the "
+                "localization loop over the line's frames on this machine (shared, so an upper bound), the map "
+                "index built before it and timed apart.")
     table = Table(f"{name.replace('-', '_')}_keypoints", f"Real flight: {name}, keypoint localization against a "
                   "mosaic of its other lines", f"kr-eval real OUT --only {name}-keypoints", list(COLUMNS),
                   engine_rows(runs),
