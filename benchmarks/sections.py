@@ -676,15 +676,22 @@ def video_speed_section(work: Path) -> list[str]:
         for flight, folder, busy in flights[::2]:
             t = locate(folder, "--mode", engine, "--map", str(ref_map), "--index", str(engine_index(work, ref_map, engine)))
             rows.append(row(engine, flight, busy, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
-    glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", ()),
-            ("lightglue (ALIKED-N16rot), 2 torch threads", ("threads=2",)),
-            ("lightglue (ALIKED-N16rot), 2 torch threads, track_map_top_k=640", ("threads=2", "track_map_top_k=640")),
-            ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"))]
-    for what, options in glue:
+    t = locate(setup / "fp2_300ft", "--mode", "sift", "--map", str(ref_map), "--index",
+               str(engine_index(work, ref_map, "sift")), "--imu-tilt", "3")
+    rows.append(row("sift, `--imu-tilt 3`", flights[0][0], False, t,
+                    f"register {1000 * t['stage_seconds']['register']:.0f}"))
+    glue = [("lightglue (ALIKED-N16rot, the default), 1 torch thread", (), ()),
+            ("lightglue (ALIKED-N16rot), 2 torch threads", ("threads=2",), ()),
+            ("lightglue (ALIKED-N16rot), 2 torch threads, track_map_top_k=640", ("threads=2", "track_map_top_k=640"),
+             ()),
+            ("lightglue (ALIKED-N16rot), 2 torch threads, `--imu-tilt 3`", ("threads=2",), ("--imu-tilt", "3")),
+            ("lightglue (XFeat + LighterGlue, CLAHE), 2 torch threads", ("features=xfeat", "clahe=true", "threads=2"),
+             ())]
+    for what, options, extra in glue:
         features = [o for o in options if o.split("=")[0] not in LightGlueMatcher.query_options]   # the index's
         t = locate(setup / "fp2_300ft", "--mode", "lightglue", "--map", str(ref_map),
                    "--index", str(engine_index(work, ref_map, "lightglue", *features)),
-                   *[a for o in options for a in ("--engine-option", o)])
+                   *[a for o in options for a in ("--engine-option", o)], *extra)
         rows.append(row(what, flights[0][0], False, t, f"register {1000 * t['stage_seconds']['register']:.0f}"))
     return ["## Speed: kr-locate at a video's frame rate, a DISK dictionary, LightGlue's options (#15, #14)", "",
             f"Machine: {machine()}. `python benchmarks/run.py docs/BENCHMARKS.md --only video_speed`. Flight Path #2 "
@@ -697,7 +704,9 @@ def video_speed_section(work: Path) -> list[str]:
             "dear one. Median ms per frame (key-region: detect / encode / match / pose); frames/s over the frame "
             "loop, cold start included (the models are loaded before it); a wrong lock is a locked frame more "
             "than 10 m off. \"One busy\": a process spinning on one core throughout. LightGlue's options through `--engine-option` (`threads`: torch "
-            "threads inside its call; 0, the default, keeps the loop's one).", "",
+            "threads inside its call; 0, the default, keeps the loop's one). `--imu-tilt 3`: where a fit's tilt "
+            "is within 3° of the logged roll/pitch (the simulator's IMU: σ 0.2°), the camera is placed by the "
+            "logged attitude under the ground the frame's centre sees (`RegistrarConfig.imu_tilt_deg`).", "",
             "| engine | flight | other load | frames | per stage | frames/s | lock rate | mean error | wrong locks |",
             "|---|---|---|---|---|---|---|---|---|", *rows, "",
             "Targets: key-region ≥ 10 frames/s (≥ 5 with a core busy), SIFT tracking ≥ 8, XFeat ≥ 5, accuracy "

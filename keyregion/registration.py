@@ -26,7 +26,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from .camera import Intrinsics, apply_homography, pose_from_ground_homography
+from .camera import Intrinsics, Pose, apply_homography, pose_from_ground_homography, rotation_enu_from_camera
 from .errors import InputError
 from .fitting import Expected, HomographyFitter, Registration, better, frame_center, frame_to_map_points
 from .geo import ReferenceMap, angle_between_deg, turned
@@ -110,6 +110,14 @@ class RegistrarConfig:
     Re-acquisition (`Tracker`): a frame lost around the last fix is searched again in windows
     grown by `track_margin_px` x each of `reacquire_factors` in turn, then, if `recover_cold`, by a
     cold start over the whole map index.
+
+    Attitude (`imu_tilt_deg`, off by default): where the tilt decomposed from a fit is within this
+    of the IMU's, the camera is placed by the IMU's roll and pitch (and the fit's heading) under
+    the ground point the frame's centre sees (`camera_position`). A homography's perspective terms
+    are its least certain part: on the simulator's 300 ft flight (IMU σ 0.2°) LightGlue's decomposed
+    tilt strays ~0.4° and its fixes 0.84 m (median), against 0.38 m placed by the IMU at 3°; SIFT's
+    strays less than the IMU's, and placed by it went 0.22 -> 0.35 m. So: for a learned engine and an
+    IMU that logs the camera's attitude (a gimbal's, not a body's with an unlogged mount).
     """
 
     scale_pyramid: tuple[float, ...] = (1.0, 0.5, 0.25)
@@ -138,6 +146,7 @@ class RegistrarConfig:
     gsd_factors: tuple[float, ...] = (1.0,)
     reacquire_factors: tuple[float, ...] = (2.0, 4.0)
     recover_cold: bool = True
+    imu_tilt_deg: float | None = None
 
     def __post_init__(self) -> None:
         if self.ransac not in METHODS:
@@ -151,6 +160,8 @@ class RegistrarConfig:
         if self.track_max_mpx is not None and not self.track_max_mpx > 0:
             raise InputError(f"track_max_mpx must be > 0 megapixels (None: the map's resolution), got "
                              f"{self.track_max_mpx}")
+        if self.imu_tilt_deg is not None and not self.imu_tilt_deg > 0:
+            raise InputError(f"imu_tilt_deg must be > 0 degrees (None: the fit's own tilt), got {self.imu_tilt_deg}")
         if not self.gsd_factors or min(self.gsd_factors) <= 0 or min(self.reacquire_factors, default=1.0) <= 0:
             raise InputError(f"gsd_factors and reacquire_factors must be positive, got {self.gsd_factors} and "
                              f"{self.reacquire_factors}")
@@ -163,16 +174,21 @@ class RegistrarConfig:
 @dataclass(frozen=True)
 class CameraFix:
     """Where the camera was, from a registration: the map pixel straight below it, its height
-    above the ground and the tilt of its optical axis from straight down."""
+    above the ground and the tilt of its optical axis from straight down (the fit's); `by_imu`
+    where the IMU's attitude placed it (`RegistrarConfig.imu_tilt_deg`)."""
 
     u: float
     v: float
     height_m: float
     tilt_deg: float
+    by_imu: bool = False
 
 
-def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: ReferenceMap) -> CameraFix:
-    """Decompose the frame->map homography with the intrinsics (planar pose, Zhang 2000).
+def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: ReferenceMap,
+                    imu: tuple[float, float] | None = None, within_deg: float | None = None) -> CameraFix:
+    """Decompose the frame->map homography with the intrinsics (planar pose, Zhang 2000); with
+    the IMU's (roll, pitch) `imu`, the camera is placed by that attitude instead where the fit's
+    tilt is within `within_deg` of it (`RegistrarConfig.imu_tilt_deg`).
 
     Unlike the frame centre, the point below the camera does not move with attitude (at 300 ft
     a 1 deg tilt moves the centre 1.6 m). The perspective terms that carry the tilt are the
@@ -187,8 +203,30 @@ def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: Referenc
     to_local = np.vstack([np.column_stack([jac, -jac @ centre]), [0.0, 0.0, 1.0]])
     cam, rot = pose_from_ground_homography(intrinsics, np.linalg.inv(to_local @ reg.homography))
     tilt = math.degrees(math.acos(min(1.0, abs(rot[2, 2]))))  # optical axis vs the vertical
+    by_imu = False
+    if imu is not None and within_deg is not None:
+        attitude = imu_attitude(rot, *imu)
+        # the two optical axes in ENU: their angle, not just their tilts' (5° forward is not 5° back)
+        by_imu = math.degrees(math.acos(min(1.0, float(rot[2] @ attitude[:, 2])))) <= within_deg
+    if by_imu:
+        w, h = reg.frame_size
+        ray = attitude @ np.linalg.inv(intrinsics.K) @ np.array([w / 2.0, h / 2.0, 1.0])
+        cam[:2] = -abs(cam[2]) * ray[:2] / -ray[2]   # from the ground the centre sees, back up its ray
     u, v = ref_map.enu_to_pixel(e[0] + cam[0], n[0] + cam[1])
-    return CameraFix(float(u), float(v), float(abs(cam[2])), tilt)
+    return CameraFix(float(u), float(v), float(abs(cam[2])), tilt, by_imu)
+
+
+def imu_attitude(rot: np.ndarray, roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """ENU-from-camera rotation of the IMU's roll and pitch at the heading of `rot` (camera from
+    ENU, as `pose_from_ground_homography` gives it: the image's up is the airframe's forward)."""
+    forward = rot.T @ np.array([0.0, -1.0, 0.0])
+    heading = math.degrees(math.atan2(forward[0], forward[1]))
+    return rotation_enu_from_camera(Pose(0.0, 0.0, 1.0, heading, roll_deg, pitch_deg))
+
+
+def imu_tilt_deg(roll_deg: float, pitch_deg: float) -> float:
+    """The optical axis's angle from straight down of a camera at this roll and pitch."""
+    return math.degrees(math.acos(math.cos(math.radians(roll_deg)) * math.cos(math.radians(pitch_deg))))
 
 
 def pose_problem(fix: CameraFix, config: RegistrarConfig, roll_deg: float | None = None,
@@ -198,7 +236,7 @@ def pose_problem(fix: CameraFix, config: RegistrarConfig, roll_deg: float | None
     The gate of a registration that needs the intrinsics; `gate_problem` holds the others."""
     if config.max_tilt_deg is None:
         return ""
-    imu = math.degrees(math.acos(math.cos(math.radians(roll_deg or 0.0)) * math.cos(math.radians(pitch_deg or 0.0))))
+    imu = imu_tilt_deg(roll_deg or 0.0, pitch_deg or 0.0)
     if abs(fix.tilt_deg - imu) > config.max_tilt_deg:
         return f"the fit puts the camera {fix.tilt_deg:.0f} deg off nadir, the IMU {imu:.0f} deg"
     return ""

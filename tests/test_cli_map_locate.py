@@ -226,6 +226,8 @@ def test_kr_locate_streams_mavlink_2_to_a_udp_listener(kr_located, kr_mapped, lo
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,x"], "separated by commas"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--gsd-factors", "1,0"], "0.2 to 5"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--track-mpx", "-1"], "--track-mpx"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--imu-tilt", "0"], "--imu-tilt"),
+    (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--imu-tilt", "3"], "places no camera by keypoints"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--engine-option", "resize=0.5"],
      "key-region mode runs no keypoint engine"),
     (["{flight}", "-o", "{out}", "--dictionary", "{dictionary}", "--mode", "fused", "--map", "{flight}/frames/000000.jpg",

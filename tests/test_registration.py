@@ -12,7 +12,7 @@ import pytest
 from affine import Affine
 from scipy.spatial import cKDTree
 
-from keyregion.camera import Intrinsics, Pose, ground_to_image
+from keyregion.camera import Intrinsics, Pose, ground_to_image, image_to_ground
 from keyregion.errors import InputError
 from keyregion.geo import ReferenceMap
 from keyregion.mapindex import IndexConfig, MapIndex
@@ -204,6 +204,41 @@ def test_camera_position_undoes_attitude():
     assert fix.tilt_deg == pytest.approx(math.degrees(math.acos(math.cos(math.radians(3)) * math.cos(math.radians(2)))),
                                          abs=0.05)
     assert np.hypot(*(frame_center(reg) - below)) * MAP_GSD > 2.0  # the centre is metres off
+
+
+def _fit_of(ref_map: ReferenceMap, intr: Intrinsics, pose: Pose) -> Registration:
+    """The frame -> map registration a camera at `pose` would give, exactly."""
+    ground = np.array([[-40.0, -40.0], [40.0, -40.0], [40.0, 40.0], [-40.0, 40.0]]) + [pose.e, pose.n]
+    image_pts = ground_to_image(intr, pose, ground)
+    map_pts = np.column_stack(ref_map.enu_to_pixel(ground[:, 0], ground[:, 1]))
+    hom = cv2.getPerspectiveTransform(image_pts.astype(np.float32), map_pts.astype(np.float32))
+    return Registration(True, homography=hom, frame_size=(intr.width, intr.height))
+
+
+def test_the_imu_places_a_camera_whose_fit_strays_in_tilt_but_not_one_it_disagrees_with():
+    """A fit 1.5° too steep (what loose perspective terms do) sees the right ground at the frame
+    centre but puts the camera 2.6 m off; the IMU's attitude under that ground point puts it back.
+    An IMU 10° from the fit (an unlogged mount tilt) is not used."""
+    ref_map = _map(np.zeros((2000, 2000, 3), np.uint8))
+    intr = Intrinsics.from_fov(1280, 720, 70.0)
+    true = Pose(e=12.0, n=-30.0, height_m=90.0, heading_deg=50.0, roll_deg=0.0, pitch_deg=5.0)
+    centre = image_to_ground(intr, true, np.array([[640.0, 360.0]]))[0]
+    forward = np.array([math.sin(math.radians(50.0)), math.cos(math.radians(50.0))])
+    steep = replace(true, pitch_deg=6.5)   # the same ground point at the frame centre, the camera further back
+    e, n = centre - 90.0 * math.tan(math.radians(6.5)) * forward
+    reg = _fit_of(ref_map, intr, replace(steep, e=float(e), n=float(n)))
+    below = np.array(ref_map.enu_to_pixel(true.e, true.n))
+    off_m = lambda fix: float(np.hypot(fix.u - below[0], fix.v - below[1]) * MAP_GSD)
+    fit = camera_position(reg, intr, ref_map)
+    lean = lambda a, b: 90.0 * (math.tan(math.radians(a)) - math.tan(math.radians(b)))  # metres between two tilts
+    assert not fit.by_imu and off_m(fit) == pytest.approx(lean(6.5, 5.0), abs=0.05)
+    placed = camera_position(reg, intr, ref_map, imu=(0.0, 5.0), within_deg=3.0)
+    assert placed.by_imu and off_m(placed) < 0.05 and placed.tilt_deg == pytest.approx(6.5, abs=0.05)
+    near = camera_position(reg, intr, ref_map, imu=(0.0, 4.0), within_deg=3.0)     # 2.5° from the fit's axis
+    assert near.by_imu and off_m(near) == pytest.approx(lean(5.0, 4.0), abs=0.05)
+    back = camera_position(reg, intr, ref_map, imu=(0.0, -4.0), within_deg=3.0)  # as steep, but 10.5° the other way
+    assert not back.by_imu and (back.u, back.v) == (fit.u, fit.v)
+    assert camera_position(reg, intr, ref_map, imu=(0.0, 5.0)).by_imu is False   # not asked to
 
 
 def test_unknown_frame_scale_uses_the_pyramid(world, frame):

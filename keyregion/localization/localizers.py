@@ -286,8 +286,10 @@ class KeypointLocalizer:
         clock.lap("register")
         if not reg.ok:
             return Fix(False, reg.reason, matches=reg.matches, inliers=reg.inliers, compass_off_deg=reg.compass_off_deg)
-        cam = camera_position(reg, self.camera, self.ref_map)
-        reason = pose_problem(cam, self.tracker.registrar.config, row.roll_deg, row.pitch_deg)
+        cfg = self.tracker.registrar.config
+        imu = None if row.roll_deg is None or row.pitch_deg is None else (row.roll_deg, row.pitch_deg)
+        cam = camera_position(reg, self.camera, self.ref_map, imu, cfg.imu_tilt_deg)
+        reason = pose_problem(cam, cfg, row.roll_deg, row.pitch_deg)
         if reason:
             self.tracker.prior, self.tracker.compass = tracked_from   # a refused frame is never the next one's prior
             return Fix(False, reason, matches=reg.matches, inliers=reg.inliers)
@@ -295,7 +297,8 @@ class KeypointLocalizer:
         residual = reg.reprojection_rmse_px * self.ref_map.gsd_m
         k = reg.inliers
         return Fix(True, "", float(e), float(n), cam.height_m, reg.rotation_deg % 360.0, matches=reg.matches,
-                   inliers=k, residual_m=residual, model=reg.model, strength=round(k / (k + 30.0), 4),
+                   inliers=k, residual_m=residual, model=f"{reg.model}+imu" if cam.by_imu else reg.model,
+                   strength=round(k / (k + 30.0), 4),
                    sigma_m=math.hypot(0.5, residual) * math.sqrt(30.0 / k), footprint_en=self._footprint(reg))
 
     def _footprint(self, reg: Registration) -> tuple[tuple[float, float], ...]:
