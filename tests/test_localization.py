@@ -491,7 +491,10 @@ def test_where_the_key_region_fix_fails_the_keypoint_fix_is_used_and_says_so():
 def test_when_both_fixes_fail_the_reason_names_both():
     fix, times, _, _ = fall_back(NO_CARS, Fix(False, "6 matches < 8"))
     assert not fix.ok and fix.reason == "2 cars in view; keypoints: 6 matches < 8"
-    assert fix.detections == 2 and times == {"encode": 0.1, "register": 0.2}
+    assert fix.detections == 2 and times == {"encode": 0.1, "register": 0.2} and math.isnan(fix.compass_off_deg)
+    turned, _, _, _ = fall_back(NO_CARS, Fix(False, "heading 40 deg disagrees with the compass's 222 deg",
+                                             compass_off_deg=178.0))
+    assert turned.compass_off_deg == 178.0   # the keypoints' compass refusal reaches kr-locate's warning
 
 
 def test_keypoint_fixes_come_in_the_frame_they_are_asked_for(pipeline_world, locate_flight_folder):

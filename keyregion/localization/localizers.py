@@ -330,6 +330,7 @@ class FallbackLocalizer:
         if fix.ok:
             return fix
         other = self.fallback.locate(image, detections, row, prior, times)
-        if not other.ok:
-            return replace(fix, reason=f"{fix.reason}; keypoints: {other.reason}")
+        if not other.ok:   # a compass refusal of either is kept (`loop.compass_warnings`), the cars' first
+            turned = fix.compass_off_deg if not math.isnan(fix.compass_off_deg) else other.compass_off_deg
+            return replace(fix, reason=f"{fix.reason}; keypoints: {other.reason}", compass_off_deg=turned)
         return replace(other, model=f"keypoints-{other.model}", detections=fix.detections)
