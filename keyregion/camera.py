@@ -269,3 +269,21 @@ def pose_from_ground_homography(intr: Intrinsics, ground_to_image: np.ndarray,
     rot = u @ vt
     centre = -rot.T @ b[:, 2]
     return np.array([centre[0], centre[1], abs(centre[2])]), rot
+
+
+def heading_of(rot: np.ndarray) -> float:
+    """Heading (deg, [0, 360)) of a camera from its rotation `rot` (camera from ENU, as
+    `pose_from_ground_homography` gives it): the image's up is the airframe's forward."""
+    forward = rot.T @ np.array([0.0, -1.0, 0.0])
+    return math.degrees(math.atan2(forward[0], forward[1])) % 360.0
+
+
+def imu_attitude(rot: np.ndarray, roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """ENU-from-camera rotation of a camera at the IMU's roll and pitch and the heading of `rot`."""
+    return rotation_enu_from_camera(Pose(0.0, 0.0, 1.0, heading_of(rot), roll_deg, pitch_deg))
+
+
+def axes_angle_deg(rot: np.ndarray, attitude: np.ndarray) -> float:
+    """Angle between the optical axes of `rot` (camera from ENU) and `attitude` (ENU from camera):
+    not just their tilts' difference (5° forward is not 5° back)."""
+    return math.degrees(math.acos(float(np.clip(rot[2] @ attitude[:, 2], -1.0, 1.0))))

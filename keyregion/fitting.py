@@ -122,9 +122,11 @@ class HomographyFitter:
         hull = cv2.convexHull(src[inl].astype(np.float32))
         base.update(reprojection_rmse_px=float(np.sqrt(np.mean(err[inl] ** 2))), scale=scale, rotation_deg=rotation,
                     coverage=float(cv2.contourArea(hull)) / (w * h))
-        reason = gate_problem(hom, Registration(False, **base), expected, self.config)
-        if expected.rotation_deg is not None and reason in ("", compass_problem(rotation, expected, self.config)):
+        # `gate_problem` in two steps: what passes every other check is told how far the compass is
+        reason = gate_problem(hom, Registration(False, **base), replace(expected, rotation_deg=None), self.config)
+        if not reason and expected.rotation_deg is not None:
             base["compass_off_deg"] = angle_between_deg(rotation, expected.rotation_deg)
+            reason = compass_problem(rotation, expected, self.config)
         return Registration(not reason, reason, None if reason else hom, **base)
 
 

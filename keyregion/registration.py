@@ -26,7 +26,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from .camera import Intrinsics, Pose, apply_homography, pose_from_ground_homography, rotation_enu_from_camera
+from .camera import Intrinsics, apply_homography, axes_angle_deg, imu_attitude, pose_from_ground_homography
 from .errors import InputError
 from .fitting import Expected, HomographyFitter, Registration, better, frame_center, frame_to_map_points
 from .geo import ReferenceMap, angle_between_deg, turned
@@ -203,25 +203,14 @@ def camera_position(reg: Registration, intrinsics: Intrinsics, ref_map: Referenc
     to_local = np.vstack([np.column_stack([jac, -jac @ centre]), [0.0, 0.0, 1.0]])
     cam, rot = pose_from_ground_homography(intrinsics, np.linalg.inv(to_local @ reg.homography))
     tilt = math.degrees(math.acos(min(1.0, abs(rot[2, 2]))))  # optical axis vs the vertical
-    by_imu = False
-    if imu is not None and within_deg is not None:
-        attitude = imu_attitude(rot, *imu)
-        # the two optical axes in ENU: their angle, not just their tilts' (5° forward is not 5° back)
-        by_imu = math.degrees(math.acos(min(1.0, float(rot[2] @ attitude[:, 2])))) <= within_deg
+    attitude = imu_attitude(rot, *imu) if imu is not None and within_deg is not None else None
+    by_imu = attitude is not None and axes_angle_deg(rot, attitude) <= within_deg
     if by_imu:
         w, h = reg.frame_size
         ray = attitude @ np.linalg.inv(intrinsics.K) @ np.array([w / 2.0, h / 2.0, 1.0])
         cam[:2] = -abs(cam[2]) * ray[:2] / -ray[2]   # from the ground the centre sees, back up its ray
     u, v = ref_map.enu_to_pixel(e[0] + cam[0], n[0] + cam[1])
     return CameraFix(float(u), float(v), float(abs(cam[2])), tilt, by_imu)
-
-
-def imu_attitude(rot: np.ndarray, roll_deg: float, pitch_deg: float) -> np.ndarray:
-    """ENU-from-camera rotation of the IMU's roll and pitch at the heading of `rot` (camera from
-    ENU, as `pose_from_ground_homography` gives it: the image's up is the airframe's forward)."""
-    forward = rot.T @ np.array([0.0, -1.0, 0.0])
-    heading = math.degrees(math.atan2(forward[0], forward[1]))
-    return rotation_enu_from_camera(Pose(0.0, 0.0, 1.0, heading, roll_deg, pitch_deg))
 
 
 def imu_tilt_deg(roll_deg: float, pitch_deg: float) -> float:

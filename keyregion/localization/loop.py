@@ -35,6 +35,8 @@ INIT_SIGMA_M = 50.0
 
 TURNED_COMPASS_FRAMES = 3
 """Frames whose only fit the compass refused half a turn away before kr-locate says the log may be turned round."""
+TURNED_WITHIN_DEG = 30.0
+"""How near half a turn from the compass such a fit must be."""
 
 Detections = Callable[..., list[Detection]]
 """Frame file name, pixels and (where the source has `slicing`) a window → that frame's detections."""
@@ -162,10 +164,10 @@ def _attempt(localizer: Localizer, detections: Detections | None, name: str, ima
 
 def compass_warnings(results: Sequence[FrameResult]) -> list[str]:
     """The line kr-locate warns with where, on `TURNED_COMPASS_FRAMES` frames or more, the compass alone
-    refused a fit half a turn (within 30°) from it. That is what a heading logged the wrong way round
+    refused a fit half a turn (within `TURNED_WITHIN_DEG`) from it. That is what a heading logged the wrong way round
     looks like (brighton-beach's reverse line: its XMP says south-west, its photos face north-east);
     the compass keeps guarding (a symmetric scene can fit turned round too), the user decides."""
-    turned = [r.point.frame for r in results if r.fix.compass_off_deg > 150.0]
+    turned = [r.point.frame for r in results if r.fix.compass_off_deg > 180.0 - TURNED_WITHIN_DEG]
     if len(turned) < TURNED_COMPASS_FRAMES:
         return []
     return [f"{len(turned)} frames (from frame {turned[0]}) fitted the map half a turn from the logged heading and "

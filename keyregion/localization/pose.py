@@ -23,7 +23,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..camera import Intrinsics, Pose, pose_from_ground_homography, rotation_enu_from_camera
+from ..camera import (Intrinsics, Pose, axes_angle_deg, heading_of, imu_attitude, pose_from_ground_homography,
+                      rotation_enu_from_camera)
 from ..errors import InputError
 from ..flight import TelemetryRow
 from ..geo import angle_between_deg
@@ -187,10 +188,8 @@ def tilted_pose(uv: np.ndarray, ground: np.ndarray, camera: Intrinsics, row: Tel
         return None
     rot, _ = cv2.Rodrigues(rvec)
     centre = (-rot.T @ tvec).ravel()
-    forward = rot.T @ np.array([0.0, -1.0, 0.0])  # the image's up is the airframe's forward
-    heading = math.degrees(math.atan2(forward[0], forward[1])) % 360.0
-    imu = rotation_enu_from_camera(Pose(0.0, 0.0, 1.0, heading, row.roll_deg or 0.0, row.pitch_deg or 0.0))
-    tilt = math.degrees(math.acos(np.clip(rot[2] @ imu[:, 2], -1.0, 1.0)))  # optical axes in ENU
+    heading = heading_of(rot)
+    tilt = axes_angle_deg(rot, imu_attitude(rot, row.roll_deg or 0.0, row.pitch_deg or 0.0))
     if tilt < config.pnp_min_tilt_deg or centre[2] <= 0 or implausible(centre[2], heading, row,
                                                                        int(inliers.sum()), config):
         return None
