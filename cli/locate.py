@@ -171,6 +171,9 @@ def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs
 @click.option("--no-compass", is_flag=True,
               help="Ignore the logged heading, FLIGHT's or the live autopilot's (a compass not to be trusted): no fit is "
                    "refused for its turn.")
+@click.option("--images-only", is_flag=True,
+              help="Ignore FLIGHT's whole log (position, height, heading, attitude): localize from the images alone, "
+                   "the scale searched and the turn found at a cold start.")
 @click.option("--coast-s", default=FilterConfig().coast_s, show_default=True,
               help="Seconds without a fix before the track says nofix.")
 @click.option("--mavlink", "mavlink_url", help=f"Stream the estimate over MAVLink 2, e.g. {DEFAULT_URL}.")
@@ -194,10 +197,11 @@ def _engine_options(mode: str, fallback: str | None, weights: Path | None, pairs
 @json_option
 def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, index_path, gsd_factors, track_mpx,
            imu_tilt, weights_path, engine_options, output, truth_path, k, prob_threshold, level_from_overlaps,
-           chain_frames, focus, init_latlon, no_compass, coast_s, mavlink_url, mavlink_profile, mavlink_rate,
+           chain_frames, focus, init_latlon, no_compass, images_only, coast_s, mavlink_url, mavlink_profile, mavlink_rate,
            mavlink_vision, realtime, dashboard_path, detector, detections_path, backbone_weights, overwrite, quiet,
            as_json, live) -> None:
     _flight_or_live(flight_path, live, {"--realtime": realtime, "--level-from-overlaps": level_from_overlaps,
+                                        "--images-only": images_only,
                                         "--detections": detections_path, "--dashboard": dashboard_path})
     output = output or Path(f"{Path(flight_path).name if live is None else 'live'}_track.csv")
     outputs = output_set(output)
@@ -206,6 +210,8 @@ def locate(flight_path, dictionary_path, mode, map_path, fallback, odometry, ind
         outputs["dashboard"] = dashboard_path
     check_new(outputs.values(), overwrite)
     flight = Flight.open(flight_path) if live is None else None
+    if images_only and flight:
+        flight = flight.images_only()
     if no_compass and flight:
         flight = flight.without_compass()
     elif no_compass:   # --live: the listener drops the autopilot's heading

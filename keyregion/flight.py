@@ -139,6 +139,12 @@ class Flight:
         then gates a fit by the heading or turns a prior by it; the turns come from the images."""
         return replace(self, telemetry=tuple(replace(row, heading_deg=None) for row in self.telemetry))
 
+    def images_only(self) -> "Flight":
+        """The flight with every logged sensor dropped (position, height, heading, attitude), only the
+        frames' times kept: a cold start from the images alone, for a log not to be trusted at all or to
+        measure what the images can do without one (the scale is then searched, the turn found)."""
+        return replace(self, telemetry=tuple(TelemetryRow(row.frame, row.time_s) for row in self.telemetry))
+
     @property
     def frame_names(self) -> list[str]:
         """The frames' file names, as detections files key them."""

@@ -66,7 +66,12 @@ class RegistrarConfig:
 
     Search: a cold start tiles the map with square sectors of half-side `sector_factor` x the
     footprint's half-diagonal, overlapping so that every footprint lies wholly inside one;
-    tracking searches the prior's window grown by `track_margin_px` (about 22 m at 0.15 m/px,
+    where none of those sectors gives a fix, the map is searched once more in sectors of
+    `fine_sector_factor` (None: not), smaller and more of them, so fewer look-alike map features
+    compete with the true ones in each window: on brighton-beach, whose line 1 is 3/4 tree crowns,
+    2 of its 6 frames locked at 2.0 and all 6 at 1.4 (and the simulator's frames, locked at the
+    first search, are unchanged; all 2.0 sectors at 1.4 would cost 2-3x the cold start's time).
+    Tracking searches the prior's window grown by `track_margin_px` (about 22 m at 0.15 m/px,
     two frames of 10 m/s flight at 1 fps). `rotations_deg` re-extracts the frame turned by
     quarter turns; the default is no sweep: SIFT is rotation invariant, and an engine that is
     not (`Matcher.rotation_invariant` False) names the turns a frame is described at
@@ -123,6 +128,7 @@ class RegistrarConfig:
     scale_pyramid: tuple[float, ...] = (1.0, 0.5, 0.25)
     rotations_deg: tuple[int, ...] = (0,)
     sector_factor: float = 2.0
+    fine_sector_factor: float | None = 1.4
     track_margin_px: float = 150.0
     max_upsample: float = 1.25
     ransac: str = "magsac"
@@ -155,8 +161,9 @@ class RegistrarConfig:
             raise InputError(f"rotations_deg must be multiples of 90, got {self.rotations_deg}")
         if not self.scale_pyramid or min(self.scale_pyramid) <= 0:
             raise InputError(f"scale_pyramid must be positive scales, got {self.scale_pyramid}")
-        if self.sector_factor <= 1.0:
-            raise InputError(f"sector_factor must be > 1 (a sector must hold a footprint), got {self.sector_factor}")
+        if self.sector_factor <= 1.0 or (self.fine_sector_factor is not None and self.fine_sector_factor <= 1.0):
+            raise InputError(f"sector_factor and fine_sector_factor must be > 1 (a sector must hold a footprint), got "
+                             f"{self.sector_factor} and {self.fine_sector_factor}")
         if self.track_max_mpx is not None and not self.track_max_mpx > 0:
             raise InputError(f"track_max_mpx must be > 0 megapixels (None: the map's resolution), got "
                              f"{self.track_max_mpx}")
@@ -385,30 +392,33 @@ class IndexRegistrar:
         tracked = isinstance(prior, Registration)
         budget = cfg.track_max_mpx if tracked and self.matcher.scale_invariant else None
         caps = self.matcher.track_caps if tracked else None
+        views = self._views(frame, scales, self.frame_turns(prior), budget, caps[0] if caps else None)
+        sectors = [cfg.sector_factor] + ([cfg.fine_sector_factor] if prior is None and cfg.fine_sector_factor else [])
         best: Registration | None = None
-        for view in self._views(frame, scales, self.frame_turns(prior), budget,
-                                 caps[0] if caps else None):
-            gate = Expected(view.scale if expected is None else expected, heading_deg)
-            footprint = self._footprint_radius(view, size)
-            track_radius = footprint + cfg.track_margin_px
-            if prior is None:
-                radius = cfg.sector_factor * footprint
-                windows = [(c, radius) for c in self._sector_centers(radius, footprint)]
-            elif isinstance(prior, Registration):
-                windows = [_footprint_window(prior, margin)]
-            else:
-                windows = [(prior, footprint + margin)]
-            found = None
-            for center, radius in windows:
-                window = self.index.window(center, radius, view.level)
-                if caps:
-                    window = window.strongest(caps[1], _in_view(window.features.keypoints, prior, margin))
-                found = better(found, self._fit(view, window, size, mode, gate))
-            if prior is None and found.ok:
-                # a sector only had to contain the footprint: re-match on the tracking window
-                window = self.index.window(frame_center(found), track_radius, view.level)
-                found = better(found, self._fit(view, window, size, mode, gate))
-            best = better(best, found)
+        for sector_factor in sectors:
+            for view in views:
+                gate = Expected(view.scale if expected is None else expected, heading_deg)
+                footprint = self._footprint_radius(view, size)
+                if prior is None:
+                    radius = sector_factor * footprint
+                    windows = [(c, radius) for c in self._sector_centers(radius, footprint)]
+                elif isinstance(prior, Registration):
+                    windows = [_footprint_window(prior, margin)]
+                else:
+                    windows = [(prior, footprint + margin)]
+                found = None
+                for center, radius in windows:
+                    window = self.index.window(center, radius, view.level)
+                    if caps:
+                        window = window.strongest(caps[1], _in_view(window.features.keypoints, prior, margin))
+                    found = better(found, self._fit(view, window, size, mode, gate))
+                if prior is None and found.ok:
+                    # a sector only had to contain the footprint: re-match on the tracking window
+                    window = self.index.window(frame_center(found), footprint + cfg.track_margin_px, view.level)
+                    found = better(found, self._fit(view, window, size, mode, gate))
+                best = better(best, found)
+            if best.ok:
+                break  # the finer sectors are only for a cold start the first search could not fix
         return replace(best, seconds=time.perf_counter() - start)
 
 

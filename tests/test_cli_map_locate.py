@@ -15,6 +15,7 @@ import shutil
 import socket
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
@@ -319,6 +320,38 @@ def test_kr_locate_runs_the_built_in_detector_when_given_no_detections_file(kr_m
     assert summary["frames"] == len(read_rows(track)[1]) > 0
     # a frame is encoded only when its detector found at least three cars in it
     assert summary["stage_seconds"]["detect"] > 0 and "encode" in summary["stage_seconds"]
+
+
+def test_kr_locate_images_only_localizes_a_flight_whose_whole_log_is_wrong(locate_flight_folder, pipeline_world,
+                                                                          tmp_path):
+    # height logged twice too high, heading a quarter turn off, the attitude 20 deg off: kr-locate
+    # believes the log and fails; --images-only searches the scale and finds the turn itself
+    flight = tmp_path / "flight"
+    shutil.copytree(locate_flight_folder, flight)
+    rows = list(csv.DictReader((flight / "telemetry.csv").open()))
+    for row in rows:
+        row.update(alt_m=f"{2 * float(row['alt_m']):.3f}", heading_deg=f"{(float(row['heading_deg']) + 90) % 360:.3f}",
+                   pitch_deg="20.0", roll_deg="-20.0")
+    with (flight / "telemetry.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    argv = [flight, "--mode", "sift", "--map", pipeline_world / "map.tif", "-q", "--json",
+            "--truth", locate_flight_folder / "truth.csv"]
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "log.csv"])
+    assert code == 0, err
+    believed = summary_of(out)
+    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "images.csv", "--images-only"])
+    assert code == 0, err
+    images = summary_of(out)
+    code, out, err = run(kr_locate, [locate_flight_folder, *argv[1:], "-o", tmp_path / "right.csv"])
+    right = summary_of(out)  # the same flight with its log right
+    assert believed["lock_rate"] < 0.2 and images["lock_rate"] >= 0.6 * right["lock_rate"] > 0
+    assert images["median_error_m"] < right["median_error_m"] + 1.0 and images["wrong_locks"] == 0
+    _, track = read_rows(tmp_path / "images.csv")
+    heights = [float(r["alt_m"]) for r in track if r["status"] == "lock"]
+    truth_h = [float(r["alt_m"]) for r in csv.DictReader((locate_flight_folder / "truth.csv").open())]
+    assert abs(np.median(heights) / np.median(truth_h) - 1) < 0.1  # the scale found, not the logged one
 
 
 def test_kr_locate_no_compass_localizes_a_flight_whose_logged_heading_is_half_a_turn_off(

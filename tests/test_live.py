@@ -320,6 +320,8 @@ def test_ctrl_c_ends_a_live_run_with_its_track_written(live_flight, pipeline_wor
     (["--live", "{video}", "--telemetry", "udpin:127.0.0.1:9", "--camera", "{video}"], "{video}"),
     (["--live", "{video}", "--telemetry", "udpin:127.0.0.1:9", "--camera", "{camera}", "--realtime"],
      "--realtime: only with a FLIGHT folder"),
+    (["--live", "{video}", "--telemetry", "udpin:127.0.0.1:9", "--camera", "{camera}", "--images-only"],
+     "--images-only: only with a FLIGHT folder"),
     (["--live", "{video}", "--telemetry", "udpin:127.0.0.1:{port}", "--camera", "{camera}",
       "--telemetry-timeout", "0.3"], "no telemetry from udpin:127.0.0.1:"),
 ])

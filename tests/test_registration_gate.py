@@ -120,6 +120,37 @@ def world():
     return image, matcher, MapIndex.build(_map(image), matcher, INDEX)
 
 
+class _Windows:
+    """A map index that records the radius of every window a registrar asks it for."""
+
+    def __init__(self, inner: MapIndex) -> None:
+        self.inner, self.radii = inner, []
+
+    def window(self, center, radius, level):
+        self.radii.append(round(radius, 3))
+        return self.inner.window(center, radius, level)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.mark.parametrize("fine", [1.4, None], ids=["finer-sectors", "off"])
+def test_a_cold_start_no_sector_fixed_is_searched_again_in_finer_sectors_and_one_that_locked_is_not(world, fine):
+    image, matcher, index = world
+    footprint = 0.9 * MAP_GSD / index.gsd_m * math.hypot(FRAME_W, FRAME_H) / 2   # map px, at the barometer's scale
+    sectors = {round(2.0 * footprint, 3)}
+    windows = _Windows(index)
+    registrar = IndexRegistrar(windows, matcher, RegistrarConfig(fine_sector_factor=fine))
+    locked = registrar.register(_warp(image, _true_homography((400.0, 380.0), 0.0, 0.9)), None, 0.9 * MAP_GSD)
+    assert locked.ok and set(windows.radii) - sectors == {round(footprint + GATE.track_margin_px, 3)}  # its re-match
+    windows.radii.clear()
+    lost = registrar.register(np.full((FRAME_H, FRAME_W, 3), 128, np.uint8), None, 0.9 * MAP_GSD)
+    assert not lost.ok and set(windows.radii) == sectors | ({round(fine * footprint, 3)} if fine else set())
+    assert windows.radii.count(round(2.0 * footprint, 3)) < len(windows.radii) / 2 or fine is None  # more, smaller
+    with pytest.raises(InputError, match="fine_sector_factor"):
+        RegistrarConfig(fine_sector_factor=1.0)
+
+
 def _lost_track(world, config: RegistrarConfig, jump_to: tuple[float, float]) -> tuple[Registration, list]:
     """Lock on one frame, then register one that jumped to `jump_to`: the second registration and the searches."""
     image, matcher, index = world

@@ -41,13 +41,16 @@ from .flights import (WRONG_LOCK_M, Score, Split, cross_line_splits, exif_max_wi
 from .ilkeston import MAX_WIDTH as ILKESTON_WIDTH
 from .tables import Column, Table
 
-ENGINES = {"sift": ("sift", None, True), "sift --track-mpx 0": ("sift", RegistrarConfig(track_max_mpx=None), True),
-           "xfeat": ("xfeat", None, True), "lightglue": ("lightglue", None, True),
-           "sift --no-compass": ("sift", None, False)}
-"""Row label → (engine, its registrar's settings (None: kr-locate's defaults), whether the logged heading
-is used). SIFT with the tracking budget of the default and with every frame at the mosaic's resolution;
-`--no-compass` only where a log's yaw is known to be wrong (brighton-beach)."""
-DEFAULT_ENGINES = ("sift", "sift --track-mpx 0", "xfeat", "lightglue")
+ENGINES = {"sift": ("sift", None, None), "sift --track-mpx 0": ("sift", RegistrarConfig(track_max_mpx=None), None),
+           "xfeat": ("xfeat", None, None), "lightglue": ("lightglue", None, None),
+           "sift --no-compass": ("sift", None, Flight.without_compass),
+           "sift --images-only": ("sift", None, Flight.images_only)}
+"""Row label → (engine, its registrar's settings (None: kr-locate's defaults), what is dropped from the
+line's log as kr-locate's flag drops it (None: only its lat/lon)). SIFT with the tracking budget of the
+default and with every frame at the mosaic's resolution; `--no-compass` only where a log's yaw is known
+to be wrong (brighton-beach); `--images-only`: no height, heading or attitude either, the cold start
+without priors."""
+DEFAULT_ENGINES = ("sift", "sift --track-mpx 0", "xfeat", "lightglue", "sift --images-only")
 
 
 @dataclass(frozen=True)
@@ -138,8 +141,8 @@ def locate_line(label: str, target: Path, ref_map: ReferenceMap, truth: list[Tru
                 split: Split) -> EngineRun:
     """Localize a GPS-blanked line against `ref_map` with one keypoint engine (`ENGINES[label]`), as
     kr-locate does."""
-    engine, registrar, compass = ENGINES[label]
-    flight = Flight.open(target) if compass else Flight.open(target).without_compass()
+    engine, registrar, drop = ENGINES[label]
+    flight = Flight.open(target) if drop is None else drop(Flight.open(target))
     start = time.perf_counter()
     localizer = build_localizer(engine, flight.camera, ref_map=ref_map, registrar=registrar)
     index_s = time.perf_counter() - start
@@ -217,7 +220,7 @@ def keypoint_cross_line(name: str, flight: Flight, work: Path, engines: Sequence
                 "then aligned to each other; **the mapping lines' EXIF GPS places them**, as a mapping flight's GPS "
                 "may), then the line localized "
                 "by `kr-locate LINE --mode ENGINE --map MOSAIC.tif` with its lat/lon blanked (height and heading "
-                "kept), cold-started over the whole mosaic (a lost frame re-acquired in widened windows, then by a "
+                "kept; `--images-only` rows: the whole log dropped, the scale searched), cold-started over the whole mosaic (a lost frame re-acquired in widened windows, then by a "
                 "cold start; every registration through the quality gate of `RegistrarConfig`), scored afterwards "
                 "against its EXIF GPS (consumer GNSS, a few metres: errors below ~2 m are GPS-limited). Errors over "
                 "the frames with a position (lock or coast); a wrong lock is a locked frame more than "
