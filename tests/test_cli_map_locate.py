@@ -322,33 +322,39 @@ def test_kr_locate_runs_the_built_in_detector_when_given_no_detections_file(kr_m
     assert summary["stage_seconds"]["detect"] > 0 and "encode" in summary["stage_seconds"]
 
 
-def test_kr_locate_images_only_localizes_a_flight_whose_whole_log_is_wrong(locate_flight_folder, pipeline_world,
-                                                                          tmp_path):
-    # height logged twice too high, heading a quarter turn off, the attitude 20 deg off: kr-locate
-    # believes the log and fails; --images-only searches the scale and finds the turn itself
+def _relogged_runs(source: Path, world: Path, tmp_path: Path, edit, flag: str) -> tuple[dict, dict, dict]:
+    """kr-locate (SIFT) summaries of `source` with each telemetry row changed by `edit`, as logged and with
+    `flag` (its track: tmp_path/flagged.csv), and of `source` itself with its log right."""
     flight = tmp_path / "flight"
-    shutil.copytree(locate_flight_folder, flight)
+    shutil.copytree(source, flight)
     rows = list(csv.DictReader((flight / "telemetry.csv").open()))
     for row in rows:
-        row.update(alt_m=f"{2 * float(row['alt_m']):.3f}", heading_deg=f"{(float(row['heading_deg']) + 90) % 360:.3f}",
-                   pitch_deg="20.0", roll_deg="-20.0")
+        edit(row)
     with (flight / "telemetry.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    argv = [flight, "--mode", "sift", "--map", pipeline_world / "map.tif", "-q", "--json",
-            "--truth", locate_flight_folder / "truth.csv"]
-    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "log.csv"])
-    assert code == 0, err
-    believed = summary_of(out)
-    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "images.csv", "--images-only"])
-    assert code == 0, err
-    images = summary_of(out)
-    code, out, err = run(kr_locate, [locate_flight_folder, *argv[1:], "-o", tmp_path / "right.csv"])
-    right = summary_of(out)  # the same flight with its log right
+    argv = ["--mode", "sift", "--map", world / "map.tif", "-q", "--json", "--truth", source / "truth.csv"]
+    summaries = []
+    for folder, name, extra in ((flight, "logged", ()), (flight, "flagged", (flag,)), (source, "right", ())):
+        code, out, err = run(kr_locate, [folder, *argv, "-o", tmp_path / f"{name}.csv", *extra])
+        assert code == 0, err
+        summaries.append(summary_of(out))
+    return tuple(summaries)
+
+
+def test_kr_locate_images_only_localizes_a_flight_whose_whole_log_is_wrong(locate_flight_folder, pipeline_world,
+                                                                          tmp_path):
+    # height logged twice too high, heading a quarter turn off, the attitude 20 deg off: kr-locate
+    # believes the log and fails; --images-only searches the scale and finds the turn itself
+    def wrong(row: dict) -> None:
+        row.update(alt_m=f"{2 * float(row['alt_m']):.3f}", heading_deg=f"{(float(row['heading_deg']) + 90) % 360:.3f}",
+                   pitch_deg="20.0", roll_deg="-20.0")
+
+    believed, images, right = _relogged_runs(locate_flight_folder, pipeline_world, tmp_path, wrong, "--images-only")
     assert believed["lock_rate"] < 0.2 and images["lock_rate"] >= 0.6 * right["lock_rate"] > 0
     assert images["median_error_m"] < right["median_error_m"] + 1.0 and images["wrong_locks"] == 0
-    _, track = read_rows(tmp_path / "images.csv")
+    _, track = read_rows(tmp_path / "flagged.csv")
     heights = [float(r["alt_m"]) for r in track if r["status"] == "lock"]
     truth_h = [float(r["alt_m"]) for r in csv.DictReader((locate_flight_folder / "truth.csv").open())]
     assert abs(np.median(heights) / np.median(truth_h) - 1) < 0.1  # the scale found, not the logged one
@@ -357,25 +363,10 @@ def test_kr_locate_images_only_localizes_a_flight_whose_whole_log_is_wrong(locat
 def test_kr_locate_no_compass_localizes_a_flight_whose_logged_heading_is_half_a_turn_off(
         locate_flight_folder, pipeline_world, tmp_path):
     # brighton-beach's reverse line: its yaw logged 180 deg off what its photos show
-    flight = tmp_path / "flight"
-    shutil.copytree(locate_flight_folder, flight)
-    rows = list(csv.DictReader((flight / "telemetry.csv").open()))
-    for row in rows:
+    def turned(row: dict) -> None:
         row["heading_deg"] = f"{(float(row['heading_deg']) + 180.0) % 360.0:.3f}"
-    with (flight / "telemetry.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    argv = [flight, "--mode", "sift", "--map", pipeline_world / "map.tif", "-q", "--json",
-            "--truth", locate_flight_folder / "truth.csv"]
-    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "compass.csv"])
-    assert code == 0, err
-    trusted = summary_of(out)
-    code, out, err = run(kr_locate, [*argv, "-o", tmp_path / "no-compass.csv", "--no-compass"])
-    assert code == 0, err
-    ignored = summary_of(out)
-    code, out, err = run(kr_locate, [locate_flight_folder, *argv[1:], "-o", tmp_path / "right.csv"])
-    right = summary_of(out)  # the same flight with its compass right
+
+    trusted, ignored, right = _relogged_runs(locate_flight_folder, pipeline_world, tmp_path, turned, "--no-compass")
     assert trusted["lock_rate"] < 0.2 and ignored["lock_rate"] >= max(0.8 * right["lock_rate"], 0.4)
     # the refused frames fitted half a turn from the log: kr-locate says so, and what to do
     assert any("half a turn from the logged heading" in w and "--no-compass" in w for w in trusted["warnings"])
