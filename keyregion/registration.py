@@ -69,8 +69,9 @@ class RegistrarConfig:
     where none of those sectors gives a fix, the map is searched once more in sectors of
     `fine_sector_factor` (None: not), smaller and more of them, so fewer look-alike map features
     compete with the true ones in each window: on brighton-beach, whose line 1 is 3/4 tree crowns,
-    2 of its 6 frames locked at 2.0 and all 6 at 1.4 (and the simulator's frames, locked at the
-    first search, are unchanged; all 2.0 sectors at 1.4 would cost 2-3x the cold start's time).
+    2 of its 6 frames locked at 2.0 and all 6 at 1.5. The simulator's frames, locked at the first
+    search, are unchanged; a frame the compass refused is not searched again (it would fit turned
+    again); a search at 1.5 costs 3-4x one at 2.0, so it is not the first.
     Tracking searches the prior's window grown by `track_margin_px` (about 22 m at 0.15 m/px,
     two frames of 10 m/s flight at 1 fps). `rotations_deg` re-extracts the frame turned by
     quarter turns; the default is no sweep: SIFT is rotation invariant, and an engine that is
@@ -128,7 +129,7 @@ class RegistrarConfig:
     scale_pyramid: tuple[float, ...] = (1.0, 0.5, 0.25)
     rotations_deg: tuple[int, ...] = (0,)
     sector_factor: float = 2.0
-    fine_sector_factor: float | None = 1.4
+    fine_sector_factor: float | None = 1.5
     track_margin_px: float = 150.0
     max_upsample: float = 1.25
     ransac: str = "magsac"
@@ -417,8 +418,8 @@ class IndexRegistrar:
                     window = self.index.window(frame_center(found), footprint + cfg.track_margin_px, view.level)
                     found = better(found, self._fit(view, window, size, mode, gate))
                 best = better(best, found)
-            if best.ok:
-                break  # the finer sectors are only for a cold start the first search could not fix
+            if best.ok or not math.isnan(best.compass_off_deg):
+                break  # finer sectors are for a cold start that found nothing (a fit the compass refused, they would find again)
         return replace(best, seconds=time.perf_counter() - start)
 
 

@@ -147,6 +147,10 @@ def test_a_cold_start_no_sector_fixed_is_searched_again_in_finer_sectors_and_one
     lost = registrar.register(np.full((FRAME_H, FRAME_W, 3), 128, np.uint8), None, 0.9 * MAP_GSD)
     assert not lost.ok and set(windows.radii) == sectors | ({round(fine * footprint, 3)} if fine else set())
     assert windows.radii.count(round(2.0 * footprint, 3)) < len(windows.radii) / 2 or fine is None  # more, smaller
+    windows.radii.clear()   # a fit the compass refused would be found again: not searched for twice
+    turned = registrar.register(_warp(image, _true_homography((400.0, 380.0), 0.0, 0.9)), None, 0.9 * MAP_GSD,
+                                heading_deg=90.0)
+    assert "compass" in turned.reason and set(windows.radii) == sectors
     with pytest.raises(InputError, match="fine_sector_factor"):
         RegistrarConfig(fine_sector_factor=1.0)
 
