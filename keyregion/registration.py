@@ -71,7 +71,10 @@ class RegistrarConfig:
     compete with the true ones in each window: on brighton-beach, whose line 1 is 3/4 tree crowns,
     2 of its 6 frames locked at 2.0 and all 6 at 1.5. The simulator's frames, locked at the first
     search, are unchanged; a frame the compass refused is not searched again (it would fit turned
-    again); a search at 1.5 costs 3-4x one at 2.0, so it is not the first.
+    again); a search at 1.5 costs 3-4x one at 2.0, so it is not the first. The second search tests
+    many more windows, so it takes a homography only (no similarity fallback: at a cold start
+    without a scale it locked a satellite pair 400 px off on 9 inliers), and only where the frame's
+    ground resolution is known: without one the pyramid's scales already multiply the hypotheses.
     Tracking searches the prior's window grown by `track_margin_px` (about 22 m at 0.15 m/px,
     two frames of 10 m/s flight at 1 fps). `rotations_deg` re-extracts the frame turned by
     quarter turns; the default is no sweep: SIFT is rotation invariant, and an engine that is
@@ -292,6 +295,8 @@ class IndexRegistrar:
         index.check(matcher=self.matcher)
         self.config = config or RegistrarConfig()
         self.fitter = HomographyFitter(self.config)
+        # the finer sectors' second search tests many more windows: a homography only, never the weaker similarity
+        self.fine_fitter = HomographyFitter(replace(self.config, min_similarity_inliers=0))
 
     # -- frame side ---------------------------------------------------------------------------
 
@@ -348,8 +353,8 @@ class IndexRegistrar:
                 for j in range(nv) for i in range(nu)]
 
     def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str,
-             expected: Expected) -> Registration:
-        """Match the view against the window's features, then fit."""
+             expected: Expected, fitter: HomographyFitter | None = None) -> Registration:
+        """Match the view against the window's features, then fit (by `fitter`, default the registrar's)."""
         base = {"mode": mode, "frame_size": frame_size, "frame_features": len(view.features),
                 "map_features": len(window.features), "level": view.level}
         if len(view.features) == 0:
@@ -357,8 +362,8 @@ class IndexRegistrar:
         if len(window.features) == 0:
             return Registration(False, "no map features in the searched window", **base)
         pairs = self.matcher.match(view.features, window.features)
-        return self.fitter.fit(view.features.keypoints[pairs[:, 0]], window.features.keypoints[pairs[:, 1]],
-                               expected, base)
+        return (fitter or self.fitter).fit(view.features.keypoints[pairs[:, 0]],
+                                           window.features.keypoints[pairs[:, 1]], expected, base)
 
     # -- entry point --------------------------------------------------------------------------
 
@@ -394,9 +399,10 @@ class IndexRegistrar:
         budget = cfg.track_max_mpx if tracked and self.matcher.scale_invariant else None
         caps = self.matcher.track_caps if tracked else None
         views = self._views(frame, scales, self.frame_turns(prior), budget, caps[0] if caps else None)
-        sectors = [cfg.sector_factor] + ([cfg.fine_sector_factor] if prior is None and cfg.fine_sector_factor else [])
+        fine = prior is None and expected is not None and cfg.fine_sector_factor
+        sectors = [(cfg.sector_factor, self.fitter)] + ([(cfg.fine_sector_factor, self.fine_fitter)] if fine else [])
         best: Registration | None = None
-        for sector_factor in sectors:
+        for sector_factor, fitter in sectors:
             for view in views:
                 gate = Expected(view.scale if expected is None else expected, heading_deg)
                 footprint = self._footprint_radius(view, size)
@@ -412,11 +418,11 @@ class IndexRegistrar:
                     window = self.index.window(center, radius, view.level)
                     if caps:
                         window = window.strongest(caps[1], _in_view(window.features.keypoints, prior, margin))
-                    found = better(found, self._fit(view, window, size, mode, gate))
+                    found = better(found, self._fit(view, window, size, mode, gate, fitter))
                 if prior is None and found.ok:
                     # a sector only had to contain the footprint: re-match on the tracking window
                     window = self.index.window(frame_center(found), footprint + cfg.track_margin_px, view.level)
-                    found = better(found, self._fit(view, window, size, mode, gate))
+                    found = better(found, self._fit(view, window, size, mode, gate, fitter))
                 best = better(best, found)
             if best.ok or not math.isnan(best.compass_off_deg):
                 break  # finer sectors are for a cold start that found nothing (a fit the compass refused, they would find again)

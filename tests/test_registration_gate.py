@@ -151,6 +151,9 @@ def test_a_cold_start_no_sector_fixed_is_searched_again_in_finer_sectors_and_one
     turned = registrar.register(_warp(image, _true_homography((400.0, 380.0), 0.0, 0.9)), None, 0.9 * MAP_GSD,
                                 heading_deg=90.0)
     assert "compass" in turned.reason and set(windows.radii) == sectors
+    windows.radii.clear()   # without a ground resolution the pyramid's scales are the many hypotheses: once
+    assert not registrar.register(np.full((FRAME_H, FRAME_W, 3), 128, np.uint8), None, None).ok
+    assert set(windows.radii) == {round(2.0 * s * math.hypot(FRAME_W, FRAME_H) / 2, 3) for s in GATE.scale_pyramid}
     with pytest.raises(InputError, match="fine_sector_factor"):
         RegistrarConfig(fine_sector_factor=1.0)
 
