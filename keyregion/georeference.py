@@ -143,10 +143,12 @@ class Georeferencer:
         return from_registration(row.frame, self._tracker(image, gsd), self.ref_map, self.frame)
 
 
-MAPPING_REGISTRAR = RegistrarConfig(track_max_mpx=None)
+MAPPING_REGISTRAR = RegistrarConfig(track_max_mpx=None, fine_sector_factor=None)
 """Keypoint georeferencing describes every frame at the map's resolution: the dictionary's ground
 positions come from these registrations, made once, so they get the precision kr-locate's
-tracking trades for speed (`RegistrarConfig.track_max_mpx`)."""
+tracking trades for speed (`RegistrarConfig.track_max_mpx`). Nor does a cold start get the finer
+sectors' second search: a mapping frame is rather skipped than placed by the weakest fits (on the
+simulator's two overlapping flights one so placed put an identity 3.7 m from its car)."""
 
 
 def flight_georeferencer(method: str, flight: Flight, ref_map: ReferenceMap | None = None,
