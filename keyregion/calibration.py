@@ -453,7 +453,9 @@ def turned_lines(camera: Intrinsics, logged: Sequence[Pose], lines: np.ndarray,
             out[i] = d
         return out
 
-    median = lambda distances: float(np.median(np.concatenate(distances)))
+    def median(distances: list[np.ndarray]) -> float:
+        return float(np.median(np.concatenate(distances)))
+
     matched = sorted({int(lines[k]) for m in matches for k in (m.a, m.b)})
     turned: list[int] = []
     best = median(current)

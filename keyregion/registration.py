@@ -352,6 +352,17 @@ class IndexRegistrar:
         return [((i + 0.5) * self.index.width / nu, (j + 0.5) * self.index.height / nv)
                 for j in range(nv) for i in range(nu)]
 
+    def _windows(self, footprint: float, prior: tuple[float, float] | Registration | None, margin: float,
+                 sector_factor: float) -> list[tuple[tuple[float, float], float]]:
+        """The (centre, radius) map windows a view of this footprint radius is searched in: every sector
+        at a cold start, else the prior's footprint or the window around its pixel, grown by `margin`."""
+        if prior is None:
+            radius = sector_factor * footprint
+            return [(c, radius) for c in self._sector_centers(radius, footprint)]
+        if isinstance(prior, Registration):
+            return [_footprint_window(prior, margin)]
+        return [(prior, footprint + margin)]
+
     def _fit(self, view: _View, window: MapWindow, frame_size: tuple[int, int], mode: str,
              expected: Expected, fitter: HomographyFitter | None = None) -> Registration:
         """Match the view against the window's features, then fit (by `fitter`, default the registrar's)."""
@@ -406,15 +417,8 @@ class IndexRegistrar:
             for view in views:
                 gate = Expected(view.scale if expected is None else expected, heading_deg)
                 footprint = self._footprint_radius(view, size)
-                if prior is None:
-                    radius = sector_factor * footprint
-                    windows = [(c, radius) for c in self._sector_centers(radius, footprint)]
-                elif isinstance(prior, Registration):
-                    windows = [_footprint_window(prior, margin)]
-                else:
-                    windows = [(prior, footprint + margin)]
                 found = None
-                for center, radius in windows:
+                for center, radius in self._windows(footprint, prior, margin, sector_factor):
                     window = self.index.window(center, radius, view.level)
                     if caps:
                         window = window.strongest(caps[1], _in_view(window.features.keypoints, prior, margin))
